@@ -37,6 +37,7 @@ import zarr  # noqa: E402
 
 from hoi_controller import data  # noqa: E402
 from mob_builder.demo import write_demo_corpus  # noqa: E402
+from mob_builder.windows import windows_group  # noqa: E402
 from pipeline.ingest import ingest  # noqa: E402
 from pipeline.windows import build_windows  # noqa: E402
 
@@ -83,7 +84,7 @@ def naive_rate(store: str, args) -> dict:
     k = args.rollout
     shards, starts = [], []
     for entry in root.attrs["mob_index"]["shards"]:
-        w = root[f"shards/{entry['name']}/windows"]
+        w = root[f"shards/{entry['name']}/{windows_group(entry)}"]
         s = root[f"shards/{entry['name']}/sequence"]
         arrays = {name: w[name] for name in ("x", "h", "y", "occupancy", "frame", "frame_index", "goal_world",
                                              "sequence", "mirrored")}

@@ -94,8 +94,9 @@ from mob_builder.windows import (
     ATTR_WINDOWS,
     FEATURE_WIDTHS,
     ROOT_STATS_ATTR,
-    STATS_GROUP,
     WINDOWS_GROUP,
+    stats_group,
+    windows_group,
 )
 
 log = logging.getLogger(__name__)
@@ -130,11 +131,13 @@ TORCH_DTYPES = {np.dtype(n): t for n, t in ((np.float32, torch.float32), (np.flo
 
 @dataclass(frozen=True)
 class ShardRef:
-    """A shard of one of the dataset's stores: store index, shard index in its ``mob_index``, name."""
+    """A shard of one of the dataset's stores: store index, shard index in its ``mob_index``, name,
+    and the name of its windows group as its index entry gives it."""
 
     store: int
     shard: int
     name: str
+    group: str = WINDOWS_GROUP
 
     @property
     def label(self) -> str:
@@ -248,7 +251,7 @@ class ShardReader:
             raise StoreError(f"{self.where(ref)}: {shown} unreadable ({type(exc).__name__}: {exc})") from exc
 
     def _group(self, ref: ShardRef, path: str) -> zarr.Group:
-        hint = " (run mob-builder windows)" if path == WINDOWS_GROUP else ""
+        hint = " (run mob-builder windows)" if path == ref.group else ""
         group = self._node(ref, self._root(ref.store), f"{SHARDS_GROUP}/{ref.name}/{path}", path,
                            missing=f"{path} group missing{hint}")
         if not isinstance(group, zarr.Group):
@@ -256,10 +259,10 @@ class ShardReader:
         return group
 
     def _array(self, group: zarr.Group, ref: ShardRef, name: str, shape: tuple, dtype) -> zarr.Array:
-        array = self._node(ref, group, name, f"windows/{name}")
+        array = self._node(ref, group, name, f"{ref.group}/{name}")
         if not isinstance(array, zarr.Array) or array.shape != shape or np.dtype(array.dtype) != np.dtype(dtype):
             found = (array.shape, array.dtype) if isinstance(array, zarr.Array) else "a group"
-            raise StoreError(f"{self.where(ref)}: windows/{name} is {found}, expected {shape} {np.dtype(dtype)}")
+            raise StoreError(f"{self.where(ref)}: {ref.group}/{name} is {found}, expected {shape} {np.dtype(dtype)}")
         return array
 
     def _stored(self, ref: ShardRef, name: str) -> zarr.Array:
@@ -272,7 +275,7 @@ class ShardReader:
     def index(self, ref: ShardRef, rollout: int, split: str) -> ShardIndex:
         """Check the shard's windows (attributes, every array's shape and dtype: metadata only), read
         its run table and split column, and list the examples of ``split`` ('train', 'test', 'all')."""
-        group = self._group(ref, WINDOWS_GROUP)
+        group = self._group(ref, ref.group)
         attrs = group.attrs.get(ATTR_WINDOWS) or {}
         if not attrs.get("complete"):
             raise StoreError(f"{self.where(ref)}: windows group incomplete (rerun mob-builder windows)")
@@ -285,7 +288,7 @@ class ShardReader:
         expected.update({name: ((runs,), np.dtype(np.int64)) for name in RUN_ARRAYS})
         opened = _reader_threads().map(lambda name: self._array(group, ref, name, *expected[name]), expected)
         arrays = dict(zip(expected, opened))
-        table = _read_all({n: arrays[n] for n in RUN_ARRAYS + ("split",)}, self.where(ref), "windows/")
+        table = _read_all({n: arrays[n] for n in RUN_ARRAYS + ("split",)}, self.where(ref), f"{ref.group}/")
         offset, length = table["run_offset"], table["run_length"]
         if runs and (offset.min() < 0 or length.min() < 1 or (offset + length).max() > count):
             raise StoreError(f"{self.where(ref)}: run table points outside its {count} windows")
@@ -303,8 +306,8 @@ class ShardReader:
         bits_name = f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"
         names = [f"{SEQUENCE_GROUP}/{c}" for c in VOLUME_COLUMNS] + [bits_name]
         columns = dict(zip(names, _reader_threads().map(lambda name: self._stored(ref, name), names)))
-        values = _read_all({f"{WINDOWS_GROUP}/{n}": index.arrays[n] for n in DATA_ARRAYS} | columns, where, "")
-        windows = {n: values[f"{WINDOWS_GROUP}/{n}"] for n in DATA_ARRAYS}
+        values = _read_all({f"{ref.group}/{n}": index.arrays[n] for n in DATA_ARRAYS} | columns, where, "")
+        windows = {n: values[f"{ref.group}/{n}"] for n in DATA_ARRAYS}
         volumes = {c: values[f"{SEQUENCE_GROUP}/{c}"] for c in VOLUME_COLUMNS}
         bits = values[bits_name]
         rows = volumes["occ_offset"].shape[0]
@@ -589,10 +592,17 @@ class WindowDataset(IterableDataset):
                 raise StoreError(f"{path}: shard {entry['name']!r} has windows of feature layout version "
                                  f"{summary.get('feature_layout_version')}; this loader reads version "
                                  f"{FEATURE_LAYOUT_VERSION} (run mob-builder windows --force {path})")
+            try:
+                group = windows_group(entry)
+            except StoreError as exc:
+                if not self.skip_bad_shards:
+                    raise StoreError(f"{path}: {exc}") from None
+                log.warning("%s: %s; skipping this shard (skip_bad_shards=True)", path, exc)
+                continue
             train = int(summary["train_windows"])
             weight = {"train": train, "test": int(summary["windows"]) - train, "all": int(summary["windows"])}[self.split]
             if weight:
-                self.shards.append(ShardRef(store, number, entry["name"]))
+                self.shards.append(ShardRef(store, number, entry["name"], group))
                 self.weights.append(weight)
 
     # -- epochs and resuming (main process) ------------------------------------------------------
@@ -716,19 +726,24 @@ def load_stats(stores, storage_options: dict | None = None) -> dict[str, torch.T
     """Normalisation statistics ``x_mean, x_std [269], h_mean, h_std [37], y_mean, y_std [284]`` (float32)
     over the train windows of one store, or pooled over several (weighted by their train windows).
 
-    Read from the root ``stats/`` group that ``mob-builder windows`` writes, as stored (constant
+    Read from the root statistics group that ``mob-builder windows`` writes (``stats/``, or the
+    name the root attribute gives, see :func:`mob_builder.windows.stats_group`), as stored (constant
     features have std 0; :class:`hoi_controller.model.Normalizer` leaves those unscaled).
     """
     parts = []
     for path in _paths(stores):
         store = MobStore(path, storage_options)
         summary = store.attrs.get(ROOT_STATS_ATTR)
-        if summary is None or STATS_GROUP not in store.root:
-            raise StoreError(f"{path}: no normalisation statistics (stats/ group); run mob-builder windows {path}")
+        try:
+            name = stats_group(store.attrs)
+        except StoreError as exc:
+            raise StoreError(f"{path}: {exc}") from None
+        if summary is None or name not in store.root:
+            raise StoreError(f"{path}: no normalisation statistics ({name}/ group); run mob-builder windows {path}")
         if summary.get("feature_layout_version") != FEATURE_LAYOUT_VERSION:
             raise StoreError(f"{path}: statistics of feature layout version {summary.get('feature_layout_version')}; "
                              f"this loader reads {FEATURE_LAYOUT_VERSION} (run mob-builder windows --force {path})")
-        group = store.root[STATS_GROUP]
+        group = store.root[name]
         values = {f"{k}_{s}": np.asarray(group[f"{k}_{s}"][...], np.float64) for k in FEATURE_WIDTHS for s in ("mean", "std")}
         parts.append((int(summary["train_windows"]), values))
     out = parts[0][1] if len(parts) == 1 else _pooled_stats(parts)

@@ -176,8 +176,9 @@ def windows(
                                 force=force, progress=progress)
     except MobError as exc:
         raise _fail(exc, 1) from None
+    removed = f", removed {len(summary.removed)} leftover groups of an interrupted run" if summary.removed else ""
     typer.echo(f"{store}: {summary.shards} shards, {summary.already} already had windows, {summary.built} built "
-               f"({summary.windows} windows) in {summary.seconds:.1f} s")
+               f"({summary.windows} windows){removed} in {summary.seconds:.1f} s")
 
 
 @app.command()

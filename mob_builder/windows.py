@@ -8,15 +8,31 @@ order). ``mob-builder schema`` prints it as a table.
 Attributes ``mob_windows``: feature_layout_version, contact rule, grid (cells, cell size),
 counts, ``complete: true`` (written last). The store root gets ``stats/`` (mean and std per
 feature over all train windows) once every shard has windows.
+
+Group names. A shard's index entry names its windows group (``windows.group``) and the root
+attribute ``mob_window_stats`` names the statistics group (``group``); an absent name means
+``windows`` / ``stats``, so stores written before names existed read unchanged. A first build
+writes ``windows``; a rebuild writes ``windows.<6 hex>`` beside the committed group, so that
+readers keep the committed windows until one atomic root write switches the index to the new
+group, and only then is the old group deleted (the statistics likewise, then copied back to
+``stats``). Every reader looks the names up with :func:`windows_group` and :func:`stats_group`;
+groups of those names that nothing references are leftovers of an interrupted run, removed by
+:func:`remove_leftover_groups` at the start of the next one.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import re
+import secrets
+from collections.abc import Mapping
 
 import numpy as np
 import torch
 import zarr
+from zarr.core.sync import sync
 
 from mob_builder.canonical_occupancy import (
     CELL_SIZE,
@@ -34,6 +50,7 @@ from mob_builder.features import (
     TARGET_LAYOUT,
     run_features_np,
 )
+from mob_builder.errors import StoreError
 from mob_builder.store.schema import (
     ATTR_INDEX,
     FRAME_GROUP,
@@ -52,6 +69,66 @@ MIN_RUN_STEPS = 5  # two of history, one window, two of targets
 WINDOW_CHUNK = 8192
 
 FEATURE_WIDTHS = {"x": STATE_LAYOUT.width, "h": HISTORY_LAYOUT.width, "y": TARGET_LAYOUT.width}
+#: legal names of a shard's windows group and of the root statistics group: the default, or the
+#: default plus a dot and 6 hex digits (a rebuild); anything else in the index is refused, so a
+#: crafted name cannot point a reader outside its shard ("../other/windows")
+_WINDOWS_NAME = re.compile(r"windows(\.[0-9a-f]{6})?")
+_STATS_NAME = re.compile(r"stats(\.[0-9a-f]{6})?")
+
+
+def windows_group(entry: Mapping) -> str:
+    """Name of the windows group of the shard whose index entry is ``entry`` (``windows`` when the
+    entry names none, as in stores written before group names). :class:`StoreError` for a name
+    that is not ``windows`` or ``windows.<6 hex>``."""
+    name = (entry.get("windows") or {}).get("group", WINDOWS_GROUP)
+    if not isinstance(name, str) or not _WINDOWS_NAME.fullmatch(name):
+        raise StoreError(f"shard {entry.get('name')!r}: index names windows group {name!r} "
+                         "(expected 'windows' or 'windows.<6 hex digits>')")
+    return name
+
+
+def stats_group(attrs: Mapping) -> str:
+    """Name of the root statistics group given the root attributes ``attrs`` (``stats`` when
+    ``mob_window_stats`` names none). :class:`StoreError` for an illegal name."""
+    name = (attrs.get(ROOT_STATS_ATTR) or {}).get("group", STATS_GROUP)
+    if not isinstance(name, str) or not _STATS_NAME.fullmatch(name):
+        raise StoreError(f"root attribute {ROOT_STATS_ATTR} names statistics group {name!r} "
+                         "(expected 'stats' or 'stats.<6 hex digits>')")
+    return name
+
+
+def windows_digest(entries: list[Mapping]) -> str:
+    """Fingerprint of the windows the index lists (each shard's name and windows summary, which
+    holds its group name and build time); the statistics record the one they were computed from,
+    so a run that committed windows but died before the statistics is detected and finished."""
+    built = sorted((e["name"], e["windows"]) for e in entries if e.get("windows"))
+    return hashlib.sha256(json.dumps(built, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _fresh_name(default: str, taken: set[str]) -> str:
+    """A ``<default>.<6 hex>`` name not in ``taken``."""
+    while True:
+        name = f"{default}.{secrets.token_hex(3)}"
+        if name not in taken:
+            return name
+
+
+def _reopen(root: zarr.Group) -> zarr.Group:
+    """``root`` opened again: zarr caches a group's attributes when it is opened, and the index
+    must be merged into what is on disk now, not into what it was when the run began."""
+    return zarr.open_group(store=root.store, path=root.path, mode="r+", zarr_format=3)
+
+
+def _children(group: zarr.Group) -> list[str]:
+    """Names under ``group`` as stored (also a half-deleted child whose zarr.json is gone, which
+    zarr's own listing no longer reports)."""
+    async def collect():
+        return [key async for key in group.store.list_dir(group.path)]
+    return sync(collect())
+
+
+def _delete(group: zarr.Group, name: str) -> None:
+    del group[name]  # removes whatever is stored under the name; nothing there is no error
 
 
 #: (array, shape, meaning) of every array of a shard's ``windows`` group.
@@ -129,9 +206,20 @@ def _array(group, name, values, dims):
 
 
 def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False) -> dict:
-    """Compute and write ``shards/<shard>/windows`` from the shard's stored sequences; return its summary."""
+    """Compute and write the windows group of ``shards/<shard>`` from the shard's stored sequences;
+    return its summary (the index entry's ``windows``, plus ``shard``).
+
+    The group is ``windows`` when the index lists no windows for the shard, else a new
+    ``windows.<6 hex>`` beside the committed one, which stays untouched (readers keep using it
+    until :func:`commit_windows` switches the index). A leftover of the chosen name is replaced.
+    """
     root = zarr.open_group(store_path, mode="r+", zarr_format=3)
     group = root[f"{SHARDS_GROUP}/{shard}"]
+    entry = next((e for e in root.attrs.asdict()[ATTR_INDEX]["shards"] if e["name"] == shard), {"name": shard})
+    if entry.get("windows"):
+        target = _fresh_name(WINDOWS_GROUP, set(_children(group)))
+    else:
+        target = WINDOWS_GROUP
     seq = group[SEQUENCE_GROUP]
     table = {k: np.asarray(seq[k][...]) for k in ("frame_offset", "frame_count", "occ_offset", "occ_nbytes",
                                                    "occ_shape", "occ_origin", "occ_unit", "foot_rest_height",
@@ -161,9 +249,8 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
         runs += [(row, phase, offset + start, length) for phase, start, length in w["runs"]]
         offset += count
     arrays = {k: np.concatenate(v) for k, v in merged.items()} if merged else {}
-    if WINDOWS_GROUP in group:
-        del group[WINDOWS_GROUP]
-    wg = group.create_group(WINDOWS_GROUP)
+    _delete(group, target)
+    wg = group.create_group(target)
     dims = {"x": ("window", "feature"), "h": ("window", "feature"), "y": ("window", "feature"),
             "goal_world": ("window", "goal_joint", "xyz"), "frame": ("window", "frame_param"),
             "occupancy": ("window", "byte")}
@@ -190,41 +277,139 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
         _array(stats, f"{key}_sumsq", (values**2).sum(axis=0), ("feature",))
     summary = {"windows": int(offset), "runs": len(runs), "train_windows": int(train.sum()),
                "feature_layout_version": FEATURE_LAYOUT_VERSION}
+    created = now()
     wg.attrs.update({ATTR_WINDOWS: dict(summary, contact_rule="soft" if soft_contacts else "hard", cells=CELLS,
-                                        cell_size=CELL_SIZE, occupancy_bytes=PACKED_BYTES, created=now(),
+                                        cell_size=CELL_SIZE, occupancy_bytes=PACKED_BYTES, created=created,
                                         complete=True)})
-    return {"shard": shard, **summary}
+    return {"shard": shard, **summary, "group": target, "created": created}
 
 
-def commit_windows(root: zarr.Group, results: list[dict]) -> None:
-    """Driver only: record finished windows parts in the index (one atomic root rewrite)."""
+def commit_windows(root: zarr.Group, results: list[dict], stats: bool = False) -> dict | None:
+    """Driver only: list finished windows groups (``results`` of :func:`build_shard_windows`) in the
+    index and, with ``stats``, the store statistics over every listed shard, in ONE atomic write
+    of the root attributes; then delete the groups that write made unreferenced.
+
+    The index is re-read just before the write, so entries another writer committed meanwhile
+    are kept (without a writer lock, one committed between that read and the write is lost).
+    Killed before the write, the store still lists the previous groups (the new ones are
+    leftovers); killed after it, the new ones (the old ones are leftovers). Returns the
+    statistics summary (``None`` without ``stats``).
+    """
+    root = _reopen(root)
     attrs = root.attrs.asdict()
     index = dict(attrs[ATTR_INDEX])
     by_name = {r["shard"]: r for r in results}
-    index["shards"] = [dict(e, windows={k: v for k, v in by_name[e["name"]].items() if k != "shard"})
-                       if e["name"] in by_name else e for e in index["shards"]]
-    root.attrs.update({ATTR_INDEX: index})
+    replaced = []
+    shards = []
+    for entry in index["shards"]:
+        result = by_name.get(entry["name"])
+        if result is None:
+            shards.append(entry)
+            continue
+        if entry.get("windows") and windows_group(entry) != result["group"]:
+            replaced.append((entry["name"], windows_group(entry)))
+        shards.append(dict(entry, windows={k: v for k, v in result.items() if k != "shard"}))
+    index["shards"] = shards
+    update: dict = {ATTR_INDEX: index}
+    summary = None
+    if stats:
+        values, count = _pooled_sums(root, shards)
+        old = stats_group(attrs) if ROOT_STATS_ATTR in attrs else None
+        target = STATS_GROUP if old != STATS_GROUP else _fresh_name(STATS_GROUP, set(_children(root)))
+        _write_stats_group(root, target, values)
+        summary = {"train_windows": int(count), "feature_layout_version": FEATURE_LAYOUT_VERSION, "created": now(),
+                   "windows_digest": windows_digest(shards), "group": target}
+        update[ROOT_STATS_ATTR] = summary
+    root.attrs.update(update)  # the switch
+    shard_groups = root[SHARDS_GROUP]
+    for name, group in replaced:
+        _delete(shard_groups[name], group)
+    if stats:
+        if old is not None and old != target:
+            _delete(root, old)
+        if target != STATS_GROUP:
+            # back to the documented name, the same way: write beside, switch, delete
+            _write_stats_group(root, STATS_GROUP, values)
+            summary = dict(summary, group=STATS_GROUP)
+            root = _reopen(root)
+            root.attrs.update({ROOT_STATS_ATTR: summary})
+            _delete(root, target)
+    return summary
 
 
 def write_store_stats(root: zarr.Group) -> dict:
-    """Driver only: mean and std of x, h, y over every train window, from the shards' sums."""
-    shards = root.attrs.asdict()[ATTR_INDEX]["shards"]
+    """Driver only: mean and std of x, h, y over every train window, from the shards' sums, written
+    beside the previous statistics and switched to atomically (see :func:`commit_windows`)."""
+    return commit_windows(root, [], stats=True)
+
+
+def stats_current(root: zarr.Group) -> bool:
+    """Whether the root statistics exist under their documented name and were computed from the
+    windows the index lists now (False for stores written before statistics recorded that)."""
+    attrs = _reopen(root).attrs.asdict()
+    summary = attrs.get(ROOT_STATS_ATTR)
+    return (summary is not None and stats_group(attrs) == STATS_GROUP and STATS_GROUP in _children(root)
+            and summary.get("windows_digest") == windows_digest(attrs[ATTR_INDEX]["shards"]))
+
+
+def leftover_groups(root: zarr.Group) -> list[str]:
+    """Paths of the windows and statistics groups that the index and root attributes do not name
+    (left by an interrupted build or rebuild). Only names a windows build writes (``windows``,
+    ``windows.<hex>``, ``stats``, ``stats.<hex>``) are considered; a shard whose entry names an
+    illegal group is left alone. Judged by the attributes ``root`` was opened with."""
+    attrs = root.attrs.asdict()
+    found = []
+    shards = set(_children(root[SHARDS_GROUP])) if SHARDS_GROUP in _children(root) else set()
+    for entry in attrs.get(ATTR_INDEX, {}).get("shards", []):
+        if entry["name"] not in shards:
+            continue
+        try:
+            keep = windows_group(entry) if entry.get("windows") else None
+        except StoreError:
+            continue
+        group = root[f"{SHARDS_GROUP}/{entry['name']}"]
+        found += [f"{SHARDS_GROUP}/{entry['name']}/{name}" for name in _children(group)
+                  if name != keep and _WINDOWS_NAME.fullmatch(name)]
+    try:
+        keep = stats_group(attrs) if ROOT_STATS_ATTR in attrs else None
+    except StoreError:
+        return found
+    return found + [name for name in _children(root) if name != keep and _STATS_NAME.fullmatch(name)]
+
+
+def remove_leftover_groups(root: zarr.Group) -> list[str]:
+    """Driver only: delete the groups :func:`leftover_groups` lists; return their paths."""
+    root = _reopen(root)
+    removed = leftover_groups(root)
+    for path in removed:
+        parent, _, name = path.rpartition("/")
+        _delete(root[parent] if parent else root, name)
+    return removed
+
+
+def _pooled_sums(root: zarr.Group, shards: list[dict]) -> tuple[dict[str, np.ndarray], int]:
+    """Mean and std per feature over the train windows of the listed shards that have windows, from
+    each shard's sums; and the number of those windows."""
     totals = {k: [np.zeros(w), np.zeros(w)] for k, w in FEATURE_WIDTHS.items()}
     count = 0
     for entry in shards:
-        stats = root[f"{SHARDS_GROUP}/{entry['name']}/{WINDOWS_GROUP}/{STATS_GROUP}"]
+        if not entry.get("windows"):
+            continue
+        stats = root[f"{SHARDS_GROUP}/{entry['name']}/{windows_group(entry)}/{STATS_GROUP}"]
         count += entry["windows"]["train_windows"]
         for key in FEATURE_WIDTHS:
             totals[key][0] += np.asarray(stats[f"{key}_sum"][...])
             totals[key][1] += np.asarray(stats[f"{key}_sumsq"][...])
-    if STATS_GROUP in root:
-        del root[STATS_GROUP]
-    group = root.create_group(STATS_GROUP)
+    values = {}
     for key, (total, total_sq) in totals.items():
         mean = total / max(count, 1)
-        std = np.sqrt(np.maximum(total_sq / max(count, 1) - mean**2, 0.0))
-        _array(group, f"{key}_mean", mean.astype(np.float32), ("feature",))
-        _array(group, f"{key}_std", std.astype(np.float32), ("feature",))
-    summary = {"train_windows": int(count), "feature_layout_version": FEATURE_LAYOUT_VERSION, "created": now()}
-    root.attrs.update({ROOT_STATS_ATTR: summary})
-    return summary
+        values[f"{key}_mean"] = mean.astype(np.float32)
+        values[f"{key}_std"] = np.sqrt(np.maximum(total_sq / max(count, 1) - mean**2, 0.0)).astype(np.float32)
+    return values, count
+
+
+def _write_stats_group(root: zarr.Group, name: str, values: dict[str, np.ndarray]) -> None:
+    _delete(root, name)  # a leftover of an interrupted run; never the group the root names
+    group = root.create_group(name)
+    for key, value in values.items():
+        _array(group, key, value, ("feature",))

@@ -11,7 +11,14 @@ import zarr
 from mob_builder.errors import MobError, StoreError
 from mob_builder.features import FEATURE_LAYOUT_VERSION
 from mob_builder.store.reader import MobStore
-from mob_builder.windows import build_shard_windows, commit_windows, write_store_stats
+from mob_builder.windows import (
+    build_shard_windows,
+    commit_windows,
+    remove_leftover_groups,
+    stats_current,
+    stats_group,
+    windows_group,
+)
 from pipeline.cluster import executor
 
 
@@ -39,43 +46,68 @@ class WindowsSummary:
     built: int = 0
     windows: int = 0
     failed: list[dict] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)  # leftover groups of interrupted runs, deleted
     seconds: float = 0.0
 
 
 def build_windows(store: str, *, workers: int = 2, scheduler: str | None = None, soft_contacts: bool = False,
                   force: bool = False, progress: bool = True) -> WindowsSummary:
-    """Windows for every committed shard that lacks them (or has another layout version)."""
+    """Windows for every committed shard that lacks them (or has another layout version); with
+    ``force`` for every shard.
+
+    Shards without usable windows are committed one by one as they finish (an interrupted run
+    keeps them). Usable windows that ``force`` rebuilds are written beside the committed ones and
+    switched to, together with the new statistics, in one atomic root write once every shard is
+    done: a run interrupted before that leaves the previous windows and statistics in use, and
+    if any shard fails none is switched. Each run first deletes the leftovers of interrupted ones,
+    and rewrites the statistics whenever they were not computed from the windows now listed.
+    """
     from tqdm import tqdm
 
     started = time.time()
     reader = MobStore(store)
     summary = WindowsSummary(store=store, shards=len(reader.index))
-    todo = []
+    try:  # a crafted or corrupt group name in the index: refuse before touching anything
+        stats_group(reader.attrs)
+        for entry in reader.index:
+            windows_group(entry)
+    except StoreError as exc:
+        raise StoreError(f"{store}: {exc}") from None
+    root = zarr.open_group(store, mode="r+", zarr_format=3)
+    summary.removed = remove_leftover_groups(root)
+    todo, replacing = [], set()
     for entry in reader.index:
         done = entry.get("windows", {}).get("feature_layout_version") == FEATURE_LAYOUT_VERSION
         if done and not force:
             summary.already += 1
         else:
             todo.append(WindowTask(store, entry["name"], soft_contacts, 1 if (workers or scheduler) else None))
-    root = zarr.open_group(store, mode="r+", zarr_format=3)
+            if done:
+                replacing.add(entry["name"])
+    pending = []  # rebuilt windows of shards whose current ones stay in use until the final switch
     bar = tqdm(total=len(todo), desc="windows", unit="shard", disable=not (progress and todo), file=sys.stderr)
     with executor(workers if todo else 0, scheduler if todo else None) as run:
         for task, result in run(run_window_task, todo):
             if isinstance(result, BaseException):
                 summary.failed.append({"shard": task.shard, "reason": f"{type(result).__name__}: {result}"})
             else:
-                commit_windows(root, [result])
+                if task.shard in replacing:
+                    pending.append(result)
+                else:
+                    commit_windows(root, [result])
                 summary.built += 1
                 summary.windows += result["windows"]
             bar.update(1)
     bar.close()
-    if not summary.failed and (summary.built or force or "stats" not in root):
-        if summary.shards:
-            write_store_stats(root)
+    if summary.failed:
+        summary.removed += remove_leftover_groups(root)  # the rebuilt groups never switched to
+    elif summary.shards and (pending or summary.built or force or not stats_current(root)):
+        commit_windows(root, pending, stats=True)
     summary.seconds = time.time() - started
     if summary.failed:
         names = ", ".join(f["shard"] for f in summary.failed)
-        raise StoreError(f"{store}: windows failed for shard(s) {names}: {summary.failed[0]['reason']}")
+        kept = f"; the {len(replacing)} shard(s) being rebuilt keep their previous windows" if replacing else ""
+        raise StoreError(f"{store}: windows failed for shard(s) {names}: {summary.failed[0]['reason']}{kept}")
     return summary
 
 

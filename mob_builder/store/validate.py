@@ -185,27 +185,35 @@ def validate_store(path: str, deep: bool = True) -> list[Problem]:
 
 
 def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
-    """Invariants of the ``windows`` part of every shard that the index says has one."""
+    """Invariants of the windows group of every shard that the index says has one (the group its
+    entry names), of the root statistics, and leftovers of interrupted windows runs (warnings)."""
     from mob_builder.canonical_occupancy import PACKED_BYTES, PackedVolumes
     from mob_builder.features import FEATURE_LAYOUT_VERSION
     from mob_builder.windows import (
         ATTR_WINDOWS,
         FEATURE_WIDTHS,
         ROOT_STATS_ATTR,
-        STATS_GROUP,
-        WINDOWS_GROUP,
+        leftover_groups,
         sequence_windows,
+        stats_group,
+        windows_digest,
+        windows_group,
     )
 
     problems: list[Problem] = []
     with_windows = [e for e in store.index if "windows" in e]
     for entry in with_windows:
-        where = f"shards/{entry['name']}/{WINDOWS_GROUP}"
+        try:
+            group_name = windows_group(entry)
+        except StoreError as exc:
+            problems.append(Problem("error", f"shards/{entry['name']}", str(exc)))
+            continue
+        where = f"shards/{entry['name']}/{group_name}"
         group = store.root[f"{SHARDS_GROUP}/{entry['name']}"]
-        if WINDOWS_GROUP not in group:
+        if group_name not in group:
             problems.append(Problem("error", where, "index lists windows but the group is missing"))
             continue
-        wg = group[WINDOWS_GROUP]
+        wg = group[group_name]
         meta = wg.attrs.asdict().get(ATTR_WINDOWS, {})
         if not meta.get("complete"):
             problems.append(Problem("error", where, "windows were never marked complete"))
@@ -255,10 +263,21 @@ def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
             if not np.array_equal(np.asarray(wg["occupancy"][...])[mine], fresh["occupancy"]):
                 problems.append(Problem("error", f"{where}/occupancy", f"stored occupancy of row {row} differs from "
                                         "the canonical occupancy of the stored volume"))
+    try:
+        stats = stats_group(store.attrs)
+    except StoreError as exc:
+        return problems + [Problem("error", store.path, str(exc))]
+    summary = store.attrs.get(ROOT_STATS_ATTR)
     if with_windows and len(with_windows) == len(store.index):
-        if STATS_GROUP not in store.root or ROOT_STATS_ATTR not in store.attrs:
-            problems.append(Problem("error", STATS_GROUP, "every shard has windows but the store has no statistics"))
+        if stats not in store.root or summary is None:
+            problems.append(Problem("error", stats, "every shard has windows but the store has no statistics"))
+        elif summary.get("windows_digest") not in (None, windows_digest(store.index)):
+            problems.append(Problem("warning", stats, "statistics were computed from other windows than the index "
+                                    "lists (a windows run was interrupted; run mob-builder windows)"))
     elif with_windows:
-        problems.append(Problem("warning", STATS_GROUP, f"{len(store.index) - len(with_windows)} shards lack windows "
+        problems.append(Problem("warning", stats, f"{len(store.index) - len(with_windows)} shards lack windows "
                                 "(run mob-builder windows)"))
+    for leftover in leftover_groups(store.root):
+        problems.append(Problem("warning", leftover, "windows or statistics group that nothing references (left by "
+                                "an interrupted windows run; ignored by readers, removed by the next one)"))
     return problems
