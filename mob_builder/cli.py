@@ -11,7 +11,8 @@ from typing import Annotated
 import typer
 
 from mob_builder.conventions import DEFAULT_PADDING, DEFAULT_UNIT
-from mob_builder.errors import MobError
+from mob_builder.errors import MobError, StoreBusyError, StoreWriteError
+from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT
 
 app = typer.Typer(
     help="Build MOB (Motion Occupancy Base) stores: motion corpora -> (motion, scene occupancy) pairs "
@@ -30,6 +31,12 @@ class BodyModelName(str, Enum):
 def _fail(exc: Exception, code: int = 2) -> typer.Exit:
     typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
     return typer.Exit(code)
+
+
+#: Exit status of a run stopped by its store (another writer holds it, or it cannot be written).
+STORE_RUN_FAILED = 1
+LockTimeout = Annotated[float, typer.Option(
+    help="Seconds to wait while another writer holds the store's lock, showing who; 0 = refuse at once.")]
 
 
 @app.command()
@@ -51,12 +58,14 @@ def ingest(
     source_up: Annotated[str | None, typer.Option(help="Generic adapters (smplx_dict): up axis of the files, z or y.")] = None,
     source_fps: Annotated[float | None, typer.Option(help="Generic adapters (smplx_dict): frame rate of files that store none.")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
 ) -> None:
     """Ingest one corpus folder into a store. Resumable: rerunning skips sources already stored.
 
     Exit status: 0 when every source was ingested or skipped; otherwise the number of failed
-    sources (at most 100); 2 for a usage error. Failures are listed in the store's build
-    report (`mob-builder info STORE --failures`).
+    sources (at most 100); 2 for a usage error; 1 with one message when the store is held by
+    another writer or cannot be written (full disk, read-only...: no source is blamed).
+    Failures are listed in the store's build report (`mob-builder info STORE --failures`).
     """
     from mob_builder.corpora import get_corpus
     from mob_builder.process import VoxelSpec
@@ -74,8 +83,10 @@ def ingest(
             spec=VoxelSpec(unit=unit, padding=padding),
             body=BodySpec(body_model.value, str(model_dir) if model_dir else None),
             shard_size=shard_size, retry_failed=retry_failed, test_fraction=test_fraction,
-            mirror=do_mirror, limit=limit, progress=progress, corpus_options=options,
+            mirror=do_mirror, limit=limit, progress=progress, corpus_options=options, lock_timeout=lock_timeout,
         )
+    except (StoreBusyError, StoreWriteError) as exc:
+        raise _fail(exc, STORE_RUN_FAILED) from None
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(
@@ -103,12 +114,14 @@ def build(
     shard_size: Annotated[int, typer.Option(help="At most this many source files per shard.")] = 32,
     retry_failed: Annotated[bool, typer.Option(help="Retry sources that failed in an earlier run.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
 ) -> None:
     """Build every corpus of a manifest found under --data-root into one store (resumable).
 
     Missing corpora are skipped and reported. Ends with a table per corpus: sources found,
     ingested, failed, mirrored copies, sequences, frames and hours stored, and the paper's count.
-    Exit status: the number of failed sources (at most 100), 2 for a usage error.
+    Exit status: the number of failed sources (at most 100), 2 for a usage error, 1 when the
+    store is held by another writer or cannot be written.
     """
     from mob_builder.manifest import load_build_manifest
     from pipeline.build import build as run_build
@@ -123,7 +136,9 @@ def build(
             body = BodySpec(load_build_manifest(manifest).body_model, str(model_dir))
         summary = run_build(manifest, data_root, out, only=only.split(",") if only else None, workers=workers,
                             scheduler=scheduler, body=body, shard_size=shard_size, retry_failed=retry_failed,
-                            progress=progress)
+                            progress=progress, lock_timeout=lock_timeout)
+    except (StoreBusyError, StoreWriteError) as exc:
+        raise _fail(exc, STORE_RUN_FAILED) from None
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(format_build_table(summary))
@@ -166,6 +181,7 @@ def windows(
     soft_contacts: Annotated[bool, typer.Option(help="Foot contacts 1 below 5 cm, 0.5 below 10 cm (authors' code) instead of 0/1.")] = False,
     force: Annotated[bool, typer.Option(help="Rebuild windows that already exist.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
 ) -> None:
     """Add controller training windows (features at 10 FPS, all three phases, and ground-truth
     canonical occupancy) to every shard, then the store's normalisation statistics. Resumable."""
@@ -173,7 +189,7 @@ def windows(
 
     try:
         summary = build_windows(str(store), workers=workers, scheduler=scheduler, soft_contacts=soft_contacts,
-                                force=force, progress=progress)
+                                force=force, progress=progress, lock_timeout=lock_timeout)
     except MobError as exc:
         raise _fail(exc, 1) from None
     typer.echo(f"{store}: {summary.shards} shards, {summary.already} already had windows, {summary.built} built "

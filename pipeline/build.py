@@ -5,9 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mob_builder.errors import MobError
+from mob_builder.errors import MobError, StoreBusyError, StoreWriteError
 from mob_builder.manifest import corpus_manifests, load_build_manifest
 from mob_builder.process import VoxelSpec
+from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
 from pipeline.ingest import IngestSummary, ingest
 from pipeline.tasks import BodySpec
@@ -43,8 +44,13 @@ class BuildSummary:
 def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | None = None, *,
           only: list[str] | None = None, workers: int = 2, scheduler: str | None = None,
           body: BodySpec | None = None, shard_size: int = 32, retry_failed: bool = False,
-          progress: bool = True) -> BuildSummary:
-    """Ingest every corpus of the manifest found under ``data_root``; missing ones are reported."""
+          progress: bool = True, lock_timeout: float = DEFAULT_LOCK_TIMEOUT) -> BuildSummary:
+    """Ingest every corpus of the manifest found under ``data_root``; missing ones are reported.
+
+    Holds the store's writer lock for the whole build (``lock_timeout``: see ``ingest``); a
+    store that cannot be written stops the build (``StoreWriteError``) instead of failing
+    each remaining corpus in turn.
+    """
     manifest_path = Path(manifest_path)
     manifest = load_build_manifest(manifest_path)
     corpora = corpus_manifests(manifest_path.parent / "corpora")
@@ -60,39 +66,43 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
         selected = [e for e in manifest.corpora if e.name in only]
     spec = VoxelSpec(unit=manifest.unit, padding=manifest.padding)
     body = body or BodySpec(manifest.body_model)
-    summary = BuildSummary(store=out)
-    for entry in selected:
-        info = corpora[entry.name]
-        row = CorpusRow(corpus=entry.name, path=entry.path, status="missing", expected=info.expected_sequences)
-        folder = data_root / entry.path
-        summary.rows.append(row)
-        if not folder.is_dir():
-            row.message = f"{folder} not found"
-            continue
-        try:
-            result: IngestSummary = ingest(folder, out, info.adapter, workers=workers, scheduler=scheduler, spec=spec,
-                                           body=body, shard_size=shard_size, retry_failed=retry_failed,
-                                           test_fraction=manifest.test_fraction, mirror=info.mirror, progress=progress)
-        except MobError as exc:
-            row.status, row.message = "error", str(exc)
-            continue
-        row.status = "built"
-        row.found, row.ingested = result.files, result.ingested_files
-        row.failed, row.skipped = len(result.failed), len(result.skipped)
-    if Path(out).exists() or "://" in out:
-        try:
-            store = MobStore(out)
-        except MobError:
-            return summary
-        table = store.table
-        for row in summary.rows:
-            mask = table["corpus"] == row.corpus
-            row.sequences = int(mask.sum())
-            row.mirrored = int((table["mirrored"][mask]).sum())
-            row.frames = int(table["frame_count"][mask].sum())
-            row.hours = float((table["frame_count"][mask] / table["fps"][mask]).sum() / 3600.0)
-            stored_failures = [f for f in store.report.get("failed", []) if f["corpus"] == row.corpus]
-            row.failed = max(row.failed, len(stored_failures))
+    with StoreLock(out, f"mob-builder build {manifest_path}", lock_timeout):
+        summary = BuildSummary(store=out)
+        for entry in selected:
+            info = corpora[entry.name]
+            row = CorpusRow(corpus=entry.name, path=entry.path, status="missing", expected=info.expected_sequences)
+            folder = data_root / entry.path
+            summary.rows.append(row)
+            if not folder.is_dir():
+                row.message = f"{folder} not found"
+                continue
+            try:
+                result: IngestSummary = ingest(folder, out, info.adapter, workers=workers, scheduler=scheduler,
+                                               spec=spec, body=body, shard_size=shard_size, retry_failed=retry_failed,
+                                               test_fraction=manifest.test_fraction, mirror=info.mirror,
+                                               progress=progress)
+            except (StoreBusyError, StoreWriteError):
+                raise  # the store, not this corpus, is at fault
+            except MobError as exc:
+                row.status, row.message = "error", str(exc)
+                continue
+            row.status = "built"
+            row.found, row.ingested = result.files, result.ingested_files
+            row.failed, row.skipped = len(result.failed), len(result.skipped)
+        if Path(out).exists() or "://" in out:
+            try:
+                store = MobStore(out)
+            except MobError:
+                return summary
+            table = store.table
+            for row in summary.rows:
+                mask = table["corpus"] == row.corpus
+                row.sequences = int(mask.sum())
+                row.mirrored = int((table["mirrored"][mask]).sum())
+                row.frames = int(table["frame_count"][mask].sum())
+                row.hours = float((table["frame_count"][mask] / table["fps"][mask]).sum() / 3600.0)
+                stored_failures = [f for f in store.report.get("failed", []) if f["corpus"] == row.corpus]
+                row.failed = max(row.failed, len(stored_failures))
     return summary
 
 

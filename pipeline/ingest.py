@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mob_builder.corpora import SourceRef, get_corpus, list_corpora
-from mob_builder.errors import MobError
+from mob_builder.errors import MobError, StoreWriteError
 from mob_builder.process import VoxelSpec
 from mob_builder.splits import DEFAULT_TEST_FRACTION
+from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.store.writer import (
     commit_shards,
@@ -113,12 +114,18 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
            workers: int = 2, scheduler: str | None = None, spec: VoxelSpec = VoxelSpec(),
            body: BodySpec = BodySpec(), shard_size: int = 32, retry_failed: bool = False,
            test_fraction: float = DEFAULT_TEST_FRACTION, mirror: bool = False,
-           limit: int | None = None, progress: bool = True, corpus_options: dict | None = None) -> IngestSummary:
+           limit: int | None = None, progress: bool = True, corpus_options: dict | None = None,
+           lock_timeout: float = DEFAULT_LOCK_TIMEOUT) -> IngestSummary:
     """Ingest every source file of one corpus folder into the store ``out``; resumable.
 
     Sources already committed (same corpus and content hash) are skipped, as are sources
     that failed before (unless ``retry_failed``). ``corpus_options`` go to the adapter (only
     generic adapters take any, e.g. ``smplx_dict``'s up axis). Returns what this run did.
+
+    The run holds the store's writer lock (waiting up to ``lock_timeout`` seconds for another
+    writer, else :class:`~mob_builder.errors.StoreBusyError`). A store that cannot be written
+    (full disk, read-only...) stops the run with :class:`~mob_builder.errors.StoreWriteError`;
+    what was committed before stays, and no source is recorded as failed for it.
     """
     started = time.time()
     source_dir = Path(source_dir).expanduser().resolve()
@@ -132,57 +139,62 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
     if not paths:
         raise MobError(f"{source_dir}: no {corpus} source files (looked for {', '.join(adapter.patterns)})")
     out = str(Path(out).expanduser().resolve()) if "://" not in str(out) else str(out)
-    root = create_or_open_store(out, spec)
-    summary = IngestSummary(store=out, corpus=corpus, files=len(paths))
-    summary.orphans_removed = len(remove_orphans(root))
+    with StoreLock(out, f"mob-builder ingest {source_dir}", lock_timeout) as lock:
+        root = create_or_open_store(out, spec)
+        summary = IngestSummary(store=out, corpus=corpus, files=len(paths))
+        summary.orphans_removed = len(remove_orphans(root, lock))
 
-    store = MobStore(out)
-    done = committed_sources(store)
-    failed_before = {(f["corpus"], f["sha256"]) for f in store.report.get("failed", [])}
-    skipped_before = {(s["corpus"], s["sha256"]) for s in store.report.get("skipped", [])}
-    refs, seen = [], set()
-    for path, sha, size in hash_sources(adapter, paths, progress):
-        key = (corpus, sha)
-        if key in done or key in skipped_before or (key in failed_before and not retry_failed) or key in seen:
-            summary.already += 1
-            continue
-        seen.add(key)
-        refs.append(SourceRef(corpus=corpus, path=str(path), source_id=adapter.relative(path, source_dir),
-                              sha256=sha, size=size))
+        store = MobStore(out)
+        done = committed_sources(store)
+        failed_before = {(f["corpus"], f["sha256"]) for f in store.report.get("failed", [])}
+        skipped_before = {(s["corpus"], s["sha256"]) for s in store.report.get("skipped", [])}
+        refs, seen = [], set()
+        for path, sha, size in hash_sources(adapter, paths, progress):
+            key = (corpus, sha)
+            if key in done or key in skipped_before or (key in failed_before and not retry_failed) or key in seen:
+                summary.already += 1
+                continue
+            seen.add(key)
+            refs.append(SourceRef(corpus=corpus, path=str(path), source_id=adapter.relative(path, source_dir),
+                                  sha256=sha, size=size))
 
-    run_id = uuid.uuid4().hex[:6]
-    batches = plan_batches(refs, shard_size, workers)
-    tasks = [ShardTask(store=out, shard=shard_name(b, run_id), corpus=corpus, corpus_root=str(source_dir),
-                       sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())), spec=spec,
-                       body=body, test_fraction=test_fraction, mirror=mirror,
-                       torch_threads=1 if (workers or scheduler) else None)
-             for b in batches]
-    bar = _progress(len(refs), f"ingest {corpus}", progress and bool(tasks))
-    with executor(workers if tasks else 0, scheduler if tasks else None) as run:
-        for task, result in run(build_shard, tasks):
-            if isinstance(result, BaseException):  # the worker died (memory?) or a bug escaped
-                result = ShardResult(shard=task.shard, failed=[
-                    {"corpus": r.corpus, "source_id": r.source_id, "path": r.path, "sha256": r.sha256,
-                     "reason": f"worker failed on this batch: {type(result).__name__}: {result}"}
-                    for r in task.sources])
-            commit_shards(root, [result.entry] if result.entry else [], result.failed, result.skipped)
-            if result.done and retry_failed:
-                forget_failures(root, {(d["corpus"], d["sha256"]) for d in result.done})
-            summary.ingested_files += len(result.done)
-            summary.sequences += sum(d["sequences"] for d in result.done)
-            summary.frames += result.frames
-            summary.failed += result.failed
-            summary.skipped += result.skipped
-            bar.update(len(task.sources))
-            if result.failed:
-                bar.set_postfix(failed=len(summary.failed))
-    bar.close()
-    summary.seconds = time.time() - started
-    if summary.new_work:
-        record_run(root, {"finished": now(), "corpus": corpus, "source_dir": str(source_dir),
-                          "files": summary.files, "ingested_files": summary.ingested_files,
-                          "sequences": summary.sequences, "frames": summary.frames,
-                          "failed": len(summary.failed), "skipped": len(summary.skipped),
-                          "workers": workers if scheduler is None else scheduler,
-                          "seconds": round(summary.seconds, 2)})
+        run_id = uuid.uuid4().hex[:6]
+        batches = plan_batches(refs, shard_size, workers)
+        tasks = [ShardTask(store=out, shard=shard_name(b, run_id), corpus=corpus, corpus_root=str(source_dir),
+                           sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())), spec=spec,
+                           body=body, test_fraction=test_fraction, mirror=mirror,
+                           torch_threads=1 if (workers or scheduler) else None)
+                 for b in batches]
+        bar = _progress(len(refs), f"ingest {corpus}", progress and bool(tasks))
+        try:
+            with executor(workers if tasks else 0, scheduler if tasks else None) as run:
+                for task, result in run(build_shard, tasks):
+                    if isinstance(result, StoreWriteError):  # the store, not the batch, failed: stop the run
+                        raise result
+                    if isinstance(result, BaseException):  # the worker died (memory?) or a bug escaped
+                        result = ShardResult(shard=task.shard, failed=[
+                            {"corpus": r.corpus, "source_id": r.source_id, "path": r.path, "sha256": r.sha256,
+                             "reason": f"worker failed on this batch: {type(result).__name__}: {result}"}
+                            for r in task.sources])
+                    commit_shards(root, [result.entry] if result.entry else [], result.failed, result.skipped)
+                    if result.done and retry_failed:
+                        forget_failures(root, {(d["corpus"], d["sha256"]) for d in result.done})
+                    summary.ingested_files += len(result.done)
+                    summary.sequences += sum(d["sequences"] for d in result.done)
+                    summary.frames += result.frames
+                    summary.failed += result.failed
+                    summary.skipped += result.skipped
+                    bar.update(len(task.sources))
+                    if result.failed:
+                        bar.set_postfix(failed=len(summary.failed))
+        finally:
+            bar.close()
+        summary.seconds = time.time() - started
+        if summary.new_work:
+            record_run(root, {"finished": now(), "corpus": corpus, "source_dir": str(source_dir),
+                              "files": summary.files, "ingested_files": summary.ingested_files,
+                              "sequences": summary.sequences, "frames": summary.frames,
+                              "failed": len(summary.failed), "skipped": len(summary.skipped),
+                              "workers": workers if scheduler is None else scheduler,
+                              "seconds": round(summary.seconds, 2)})
     return summary

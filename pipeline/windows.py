@@ -10,6 +10,7 @@ import zarr
 
 from mob_builder.errors import MobError, StoreError
 from mob_builder.features import FEATURE_LAYOUT_VERSION
+from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.windows import build_shard_windows, commit_windows, write_store_stats
 from pipeline.cluster import executor
@@ -43,11 +44,21 @@ class WindowsSummary:
 
 
 def build_windows(store: str, *, workers: int = 2, scheduler: str | None = None, soft_contacts: bool = False,
-                  force: bool = False, progress: bool = True) -> WindowsSummary:
-    """Windows for every committed shard that lacks them (or has another layout version)."""
+                  force: bool = False, progress: bool = True,
+                  lock_timeout: float = DEFAULT_LOCK_TIMEOUT) -> WindowsSummary:
+    """Windows for every committed shard that lacks them (or has another layout version).
+
+    Holds the store's writer lock for the whole run (``lock_timeout``: see ``ingest``).
+    """
+    started = time.time()
+    with StoreLock(store, f"mob-builder windows {store}", lock_timeout):
+        return _build_windows(store, workers, scheduler, soft_contacts, force, progress, started)
+
+
+def _build_windows(store: str, workers: int, scheduler: str | None, soft_contacts: bool, force: bool,
+                   progress: bool, started: float) -> WindowsSummary:
     from tqdm import tqdm
 
-    started = time.time()
     reader = MobStore(store)
     summary = WindowsSummary(store=store, shards=len(reader.index))
     todo = []

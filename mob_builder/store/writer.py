@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import zarr
 
 from mob_builder import __version__
-from mob_builder.errors import StoreError
+from mob_builder.errors import StoreError, StoreWriteError
 from mob_builder.process import SequenceRecord, VoxelSpec
+from mob_builder.store.lock import StoreLock, lock_file
 from mob_builder.store.schema import (
     ATTR_INDEX,
     ATTR_META,
@@ -50,6 +52,29 @@ def now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
+@contextlib.contextmanager
+def store_writes(store: object, what: str) -> Iterator[None]:
+    """Turn an ``OSError`` while writing ``what`` into the store into :class:`StoreWriteError`.
+
+    A full disk, a read-only or permission-denied store or a quota is the environment's
+    failure, not the source's: the run stops and nothing is recorded against any source.
+    """
+    try:
+        yield
+    except OSError as exc:
+        raise StoreWriteError.from_os_error(store, what, exc) from exc
+
+
+def _location(root: zarr.Group) -> str:
+    return str(getattr(root.store, "root", None) or root.store)
+
+
+def _fresh(root: zarr.Group) -> zarr.Group:
+    """The root group re-read from the store: a ``Group`` caches the attributes it was opened
+    with, and rewriting them from that cache would drop what other commits wrote since."""
+    return zarr.open_group(store=root.store, path=root.path, mode="r+", zarr_format=3)
+
+
 def create_or_open_store(path: str | Path, spec: VoxelSpec) -> zarr.Group:
     """Open the store at ``path`` for building, creating it if needed.
 
@@ -59,20 +84,23 @@ def create_or_open_store(path: str | Path, spec: VoxelSpec) -> zarr.Group:
     path = str(path)
     try:
         root = zarr.open_group(path, mode="a", zarr_format=3)
+    except OSError as exc:
+        raise StoreWriteError.from_os_error(path, "the store's root group", exc) from exc
     except Exception as exc:
         raise StoreError(f"{path}: cannot open or create a Zarr v3 group here: {exc}") from exc
     attrs = root.attrs.asdict()
     if ATTR_VERSION not in attrs:
         if len(list(root.keys())) > 0:
             raise StoreError(f"{path}: exists and is not a MOB store (no {ATTR_VERSION} attribute)")
-        root.attrs.update({
-            ATTR_VERSION: SCHEMA_VERSION,
-            ATTR_META: {"conventions": CONVENTIONS, "voxel_spec": spec.to_dict(), "created": now(),
-                        "builder_version": __version__},
-            ATTR_INDEX: {"shards": []},
-            ATTR_REPORT: {"failed": [], "skipped": [], "runs": []},
-        })
-        root.require_group(SHARDS_GROUP)
+        with store_writes(path, "the new store's root attributes"):
+            root.attrs.update({
+                ATTR_VERSION: SCHEMA_VERSION,
+                ATTR_META: {"conventions": CONVENTIONS, "voxel_spec": spec.to_dict(), "created": now(),
+                            "builder_version": __version__},
+                ATTR_INDEX: {"shards": []},
+                ATTR_REPORT: {"failed": [], "skipped": [], "runs": []},
+            })
+            root.require_group(SHARDS_GROUP)
         return root
     if attrs[ATTR_VERSION] != SCHEMA_VERSION:
         raise StoreError(f"{path}: schema version {attrs[ATTR_VERSION]}, this builder writes {SCHEMA_VERSION}")
@@ -153,9 +181,15 @@ def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRec
 
     Called by one task per shard. A leftover group of the same name (an interrupted earlier
     attempt) is replaced. The shard is not part of the store until the driver commits it.
+    An ``OSError`` of the store (full disk...) raises :class:`StoreWriteError`.
     """
     if not records:
         raise ValueError("a shard needs at least one sequence")
+    with store_writes(store_path, f"shard {SHARDS_GROUP}/{name}"):
+        return _write_shard(store_path, name, records)
+
+
+def _write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRecord]) -> dict:
     root = zarr.open_group(str(store_path), mode="r+", zarr_format=3)
     shards = root.require_group(SHARDS_GROUP)
     if name in shards:
@@ -189,7 +223,15 @@ def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRec
 
 def commit_shards(root: zarr.Group, entries: Sequence[dict], failed: Sequence[dict] = (),
                   skipped: Sequence[dict] = ()) -> None:
-    """Driver only: list finished shards (and report entries) in the root, in one atomic write."""
+    """Driver only, holding the store's writer lock: list finished shards (and report entries)
+    in the root, in one atomic write merged into the attributes as stored now."""
+    what = f"the index (committing {', '.join(e['name'] for e in entries)})" if entries else "the build report"
+    with store_writes(_location(root), what):
+        _commit_shards(_fresh(root), entries, failed, skipped)
+
+
+def _commit_shards(root: zarr.Group, entries: Sequence[dict], failed: Sequence[dict],
+                   skipped: Sequence[dict]) -> None:
     attrs = root.attrs.asdict()
     index = dict(attrs.get(ATTR_INDEX, {"shards": []}))
     known = {e["name"] for e in index["shards"]}
@@ -207,26 +249,43 @@ def commit_shards(root: zarr.Group, entries: Sequence[dict], failed: Sequence[di
 
 
 def forget_failures(root: zarr.Group, keys: set[tuple[str, str]]) -> None:
-    """Driver only: drop report failures for (corpus, sha256) that have now been ingested."""
-    report = dict(root.attrs.asdict().get(ATTR_REPORT, {}))
-    before = report.get("failed", [])
-    after = [f for f in before if (f["corpus"], f["sha256"]) not in keys]
-    if len(after) != len(before):
-        report["failed"] = after
-        root.attrs.update({ATTR_REPORT: report})
+    """Driver only, holding the writer lock: drop report failures for (corpus, sha256) that
+    have now been ingested (merged into the attributes as stored now)."""
+    with store_writes(_location(root), "the build report"):
+        root = _fresh(root)
+        report = dict(root.attrs.asdict().get(ATTR_REPORT, {}))
+        before = report.get("failed", [])
+        after = [f for f in before if (f["corpus"], f["sha256"]) not in keys]
+        if len(after) != len(before):
+            report["failed"] = after
+            root.attrs.update({ATTR_REPORT: report})
 
 
 def record_run(root: zarr.Group, run: dict) -> None:
-    report = dict(root.attrs.asdict().get(ATTR_REPORT, {}))
-    report["runs"] = list(report.get("runs", [])) + [run]
-    root.attrs.update({ATTR_REPORT: report})
+    """Driver only, holding the writer lock: append ``run`` to the build report's runs."""
+    with store_writes(_location(root), "the build report"):
+        root = _fresh(root)
+        report = dict(root.attrs.asdict().get(ATTR_REPORT, {}))
+        report["runs"] = list(report.get("runs", [])) + [run]
+        root.attrs.update({ATTR_REPORT: report})
 
 
-def remove_orphans(root: zarr.Group) -> list[str]:
-    """Driver only: delete shard groups that no index entry lists (interrupted writes)."""
-    listed = {e["name"] for e in root.attrs.asdict().get(ATTR_INDEX, {}).get("shards", [])}
-    shards = root.require_group(SHARDS_GROUP)
-    orphans = [name for name in shards.group_keys() if name not in listed]
-    for name in orphans:
-        del shards[name]
+def remove_orphans(root: zarr.Group, lock: StoreLock) -> list[str]:
+    """Driver only: delete shard groups that no index entry lists (interrupted writes).
+
+    Only under an exclusive writer ``lock``: an unlisted shard may otherwise be another live
+    writer's shard in flight. Without one (URL stores, file systems without ``flock``) nothing
+    is removed; readers ignore unlisted shards anyway.
+    """
+    if not lock.exclusive:
+        return []
+    if not lock.held or lock.path != lock_file(_location(root)):
+        raise StoreError(f"{_location(root)}: leftover shards may only be removed while holding the writer lock")
+    with store_writes(_location(root), "removing leftover shards"):
+        root = _fresh(root)
+        listed = {e["name"] for e in root.attrs.asdict().get(ATTR_INDEX, {}).get("shards", [])}
+        shards = root.require_group(SHARDS_GROUP)
+        orphans = [name for name in shards.group_keys() if name not in listed]
+        for name in orphans:
+            del shards[name]
     return orphans
