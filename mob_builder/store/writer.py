@@ -32,7 +32,16 @@ from mob_builder.store.schema import (
     Column,
 )
 
-COMPRESSOR = zarr.codecs.ZstdCodec(level=3)
+#: Codec of every chunk we write. zstd's content checksum (xxhash of the decoded bytes, 4 bytes
+#: a chunk) makes any damaged chunk fail to decode instead of reading as wrong numbers. Chosen
+#: over a crc32c codec because it is part of the zstd frame: readers that decode zstd through
+#: libzstd (zarr-python via numcodecs, tensorstore, zarrs) verify it by default, with no further
+#: codec to support. Stores written before say ``checksum: false`` and read as before.
+COMPRESSOR = zarr.codecs.ZstdCodec(level=3, checksum=True)
+#: Array settings of the shard arrays: chunks equal to the fill value are stored too, so a
+#: missing chunk file means damage (zarr would read it as zeros). Shards so written say
+#: ``all_chunks_stored`` in their ``mob_shard`` attributes (``validate`` then requires each).
+ARRAY_CONFIG = {"write_empty_chunks": True}
 
 CONVENTIONS = {
     "up": "+z",
@@ -88,7 +97,7 @@ def _write_column(group: zarr.Group, column: Column, values: np.ndarray, chunk_r
     rows = values.shape[0]
     if column.dtype == "str":
         array = group.create_array(column.name, shape=(rows,), dtype=str, chunks=(max(rows, 1),),
-                                   compressors=COMPRESSOR, dimension_names=column.dims)
+                                   compressors=COMPRESSOR, dimension_names=column.dims, config=ARRAY_CONFIG)
         if rows:
             array[:] = values
     else:
@@ -96,7 +105,7 @@ def _write_column(group: zarr.Group, column: Column, values: np.ndarray, chunk_r
         shard_rows = chunks[0] * max(1, math.ceil(rows / chunks[0]))
         array = group.create_array(column.name, shape=values.shape, dtype=column.dtype, chunks=chunks,
                                    shards=(shard_rows,) + values.shape[1:], compressors=COMPRESSOR,
-                                   dimension_names=column.dims)
+                                   dimension_names=column.dims, config=ARRAY_CONFIG)
         if rows:
             array[...] = values
     array.attrs.update({"units": column.units, "description": column.doc})
@@ -172,7 +181,7 @@ def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRec
     chunk = max(min(bits.size, BITS_CHUNK), 1)
     occ = occ_group.create_array(OCCUPANCY_BITS, shape=bits.shape, dtype="uint8", chunks=(chunk,),
                                  shards=(chunk * max(1, math.ceil(bits.size / chunk)),),
-                                 compressors=COMPRESSOR, dimension_names=("byte",))
+                                 compressors=COMPRESSOR, dimension_names=("byte",), config=ARRAY_CONFIG)
     occ[:] = bits
     occ.attrs.update({"units": "bits", "description": "np.packbits of each C-order bool scene volume (True = solid)"})
     entry = {
@@ -183,7 +192,7 @@ def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRec
         "corpora": sorted({r.motion.corpus for r in records}),
         "created": now(),
     }
-    group.attrs.update({ATTR_SHARD: dict(entry, complete=True)})  # written last
+    group.attrs.update({ATTR_SHARD: dict(entry, complete=True, all_chunks_stored=True)})  # written last
     return entry
 
 
