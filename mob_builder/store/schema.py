@@ -27,6 +27,7 @@ README table are all generated from :data:`SEQUENCE_COLUMNS` and :data:`FRAME_CO
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 SCHEMA_VERSION = 1
@@ -46,6 +47,25 @@ ATTR_SHARD = "mob_shard"
 FRAME_CHUNK = 4096
 #: Bytes per chunk of ``occupancy/bits``.
 BITS_CHUNK = 1 << 20
+
+# Plausibility bounds of stored values, checked by ``mob-builder validate`` on every frame
+# (``validate.frame_problems``) and on every window. Checksums catch damaged bytes; these catch
+# values that decode cleanly but cannot be motion (stores written without checksums, a bad
+# writer, an edit by hand). Each is loose enough that no motion ingest accepts fails it.
+
+#: Largest |trans| component, metres: the same limit at which ingest refuses a source as
+#: "wrong units (mm?)" (``MotionSequence.validate``), so validate never rejects what ingest kept.
+MAX_TRANS_M = 1e4
+#: Largest distance of a posed body joint from its frame's root translation, metres. A body
+#: spans about 2 m and the root translation sits within about 1 m of the pelvis (measured
+#: at most 1.3 m on the demo and real AMASS sequences).
+MAX_JOINT_FROM_TRANS_M = 4.0
+#: Largest axis-angle norm in ``frame/poses``, radians. Resampled poses are at most pi; sources
+#: at 30 FPS are stored as read, and two full turns leave room for any unwrapped exporter.
+MAX_AXIS_ANGLE_RAD = 4 * math.pi
+#: Tolerance on the unit norm (and orthogonality) of the two columns of each 6D rotation in
+#: ``windows/{x,h,y}``; float32 rounding is about 1e-7.
+ROTATION_6D_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True)

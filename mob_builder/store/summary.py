@@ -9,6 +9,7 @@ import numpy as np
 
 from mob_builder.store.reader import MobStore
 from mob_builder.store.schema import OCCUPANCY_BITS, OCCUPANCY_GROUP
+from mob_builder.store.validate import describe_error
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
@@ -26,13 +27,21 @@ def disk_bytes(path: str) -> int | None:
 
 
 def summarize(path: str) -> dict:
+    """Counts of the store at ``path``. Shards whose sequence table or occupancy cannot be read
+    are listed under ``unreadable_shards`` (shard, reason) and left out of every count."""
     store = MobStore(path)
     per_corpus: dict[str, dict] = defaultdict(lambda: defaultdict(float))
     splits: dict[str, int] = defaultdict(int)
     free_m3 = []
+    unreadable = []
     for name in store.shard_names:
-        table = store.sequence_table(name)
-        bits = np.asarray(store.shard(name)[f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"][...])
+        # a damaged shard is reported, not fatal: the summary covers the shards that read
+        try:
+            table = store.sequence_table(name)
+            bits = np.asarray(store.shard(name)[f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"][...])
+        except Exception as exc:
+            unreadable.append({"shard": name, "reason": describe_error(exc)})
+            continue
         for i in range(len(table["sequence_id"])):
             corpus = str(table["corpus"][i])
             stats = per_corpus[corpus]
@@ -59,6 +68,7 @@ def summarize(path: str) -> dict:
         "free_space_m3": {"mean": float(np.mean(free_m3)) if free_m3 else 0.0,
                           "min": float(np.min(free_m3)) if free_m3 else 0.0,
                           "max": float(np.max(free_m3)) if free_m3 else 0.0},
+        "unreadable_shards": unreadable,
         "failed": report.get("failed", []),
         "skipped": report.get("skipped", []),
         "runs": len(report.get("runs", [])),
@@ -82,6 +92,9 @@ def format_summary(summary: dict, failures: bool = False) -> str:
     lines.append(f"  {'corpus':<12} {'sequences':>9} {'mirrored':>8} {'frames':>9} {'hours':>7}")
     for corpus, s in summary["corpora"].items():
         lines.append(f"  {corpus:<12} {s['sequences']:>9} {s['mirrored']:>8} {s['frames']:>9} {s['hours']:>7.2f}")
+    for item in summary.get("unreadable_shards", []):
+        lines.append(f"  UNREADABLE shard {item['shard']}: {item['reason']} (its sequences are not in the counts above; "
+                     "`mob-builder validate` lists the damage, `mob-builder repair` drops the shard)")
     lines.append(f"  build report: {len(summary['failed'])} failed, {len(summary['skipped'])} skipped sources, "
                  f"{summary['runs']} runs")
     shown = summary["failed"] if failures else summary["failed"][:5]
