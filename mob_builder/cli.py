@@ -199,6 +199,26 @@ def validate(
 
 
 @app.command()
+def repair(
+    store: Annotated[Path, typer.Argument(help="Store to repair.")],
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Only list what would be dropped.")] = False,
+) -> None:
+    """Drop committed shards that are missing or cannot be read, listing the sequences lost, so the
+    store validates and `ingest` can extend it again (a rerun re-ingests the lost sources).
+
+    Shards whose motion reads but whose windows do not keep their motion and lose their windows.
+    Exit status: 0 when the store was repaired or needed nothing; 2 for a usage error.
+    """
+    from mob_builder.store.repair import format_repair, repair_store
+
+    try:
+        result = repair_store(str(store), dry_run=dry_run)
+    except MobError as exc:
+        raise _fail(exc) from None
+    typer.echo(format_repair(result))
+
+
+@app.command()
 def info(
     store: Annotated[Path, typer.Argument(help="Store to summarise.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
