@@ -9,6 +9,10 @@ posed with the model of its own family and gender. Accepted layouts under ``mode
 
 A missing gender falls back to the neutral model of the family (recorded in the report).
 
+**Pickles.** ``smplx`` unpickles ``.pkl`` model files, which can run code: they must come from
+the official downloads. Where a folder holds both an ``.npz`` and a ``.pkl`` of a model, the
+``.npz`` is used (in every layout), and the file used is logged and recorded (``model_file``).
+
 **Betas.** ``smplx`` keeps only 10 shape coefficients of any model file with fewer than 300
 (SMPL, SMPL-H), so AMASS's 16 SMPL-H betas would silently lose 6. We restore every coefficient
 the file has, up to the number the sequence carries, and record ``betas_used``; a sequence
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import pickle
 from pathlib import Path
 
@@ -30,25 +35,24 @@ from mob_builder.conventions import NUM_BODY_JOINTS
 from mob_builder.errors import BodyModelError
 from mob_builder.motion import MotionSequence
 
+log = logging.getLogger(__name__)
+
 _TYPES = {"smpl": "smpl", "smplh": "smplh", "smplx": "smplx"}
 
 
 def find_model_file(model_dir: Path, model_type: str, gender: str) -> Path | None:
-    """First existing model file for (type, gender) under ``model_dir`` (see module docs)."""
+    """First existing model file for (type, gender) under ``model_dir`` (see module docs): any
+    ``.npz`` layout before any ``.pkl``, since smplx unpickles ``.pkl`` files."""
     upper = f"{model_type.upper()}_{gender.upper()}"
-    candidates = []
-    for ext in ("npz", "pkl"):
-        candidates += [
-            model_dir / model_type / f"{upper}.{ext}",
-            model_dir / f"{upper}.{ext}",
-        ]
-    candidates.append(model_dir / model_type / gender / "model.npz")
+    candidates = [model_dir / model_type / f"{upper}.npz", model_dir / f"{upper}.npz",
+                  model_dir / model_type / gender / "model.npz",
+                  model_dir / model_type / f"{upper}.pkl", model_dir / f"{upper}.pkl"]
     return next((path for path in candidates if path.is_file()), None)
 
 
 def _shape_components(path: Path) -> np.ndarray:
     if path.suffix == ".npz":
-        with np.load(path, allow_pickle=True) as data:
+        with np.load(path, allow_pickle=False) as data:  # shapedirs is numeric: no unpickling needed
             return np.asarray(data["shapedirs"])
     with open(path, "rb") as handle:
         data = pickle.load(handle, encoding="latin1")
@@ -84,18 +88,23 @@ class SmplxBody:
                 f"(looked for {model_type}/{model_type.upper()}_{seq.gender.upper()}.npz|pkl, "
                 f"{model_type.upper()}_{seq.gender.upper()}.npz|pkl and {model_type}/{seq.gender}/model.npz)"
             )
-        kwargs = dict(model_type=model_type, gender=gender, ext=path.suffix[1:], num_betas=max(wanted, 1),
-                      batch_size=1)
+        if path.suffix == ".pkl":
+            log.warning("%s model (%s): using %s, which smplx unpickles (use the official download; an .npz "
+                        "beside it would be preferred)", model_type, gender, path)
+        else:
+            log.info("%s model (%s): using %s", model_type, gender, path)
+        kwargs = dict(gender=gender, ext=path.suffix[1:], num_betas=max(wanted, 1), batch_size=1)
         if model_type in ("smplh", "smplx"):
             kwargs.update(use_pca=False, flat_hand_mean=True)
         if model_type == "smplx":
             kwargs.update(num_expression_coeffs=10, use_face_contour=False)
         try:
             with contextlib.redirect_stdout(io.StringIO()):  # its "only 10 shape coefficients" note; handled below
-                model = smplx.create(str(path), **kwargs)
+                # the class itself: smplx.create takes the type from the file name, which AMASS's model.npz lacks
+                model = getattr(smplx, model_type.upper())(str(path), **kwargs)
+            available = _shape_components(path)
         except Exception as exc:
             raise BodyModelError(f"{path}: smplx could not load this {model_type} model: {exc}") from exc
-        available = _shape_components(path)
         limit = available.shape[-1] if model_type != "smplx" else min(available.shape[-1], 300)
         used = min(wanted, limit)
         if used > model.num_betas:  # undo smplx's silent cut to 10
