@@ -28,7 +28,7 @@ key                   shape           meaning
 ``volume_index``      [B]             which volume of ``volumes`` each example stands in, int64
 ``worker``            int             loader worker that made the batch (bookkeeping for resuming)
 ``batch_index``       int             number of the batch within that worker's epoch
-``skipped_shards``    tuple[str]      ``"<store>/<shard>"`` of shards this worker skipped as unreadable
+``skipped_shards``    tuple[str]      ``"<store>/<shard>"`` of shards this worker skipped (unreadable, non-finite)
 ====================  ==============  ====================================================================
 
 All tensors of a batch are views of one byte buffer, so a DataLoader worker sends a batch as
@@ -117,6 +117,8 @@ WINDOW_ARRAYS: dict[str, tuple[tuple[int, ...], np.dtype]] = {
     "mirrored": ((), np.dtype(bool)),
     "split": ((), np.dtype(np.uint8)),
 }
+#: float arrays checked for NaN/inf as a shard is read (a non-finite input makes every loss of its batch NaN)
+FINITE_ARRAYS = ("x", "h", "y", "frame", "goal_world")
 #: arrays gathered at every step of an example
 STEP_ARRAYS = ("x", "h", "y", "occupancy", "frame", "frame_index")
 #: arrays read whole when a shard enters a buffer (split is only needed by the index)
@@ -213,6 +215,20 @@ def _read(array: zarr.Array, where: str, name: str) -> np.ndarray:
         raise StoreError(f"{where}: cannot read {name} ({type(exc).__name__}: {exc})") from exc
 
 
+def _check_finite(where: str, name: str, values: np.ndarray) -> None:
+    """StoreError naming ``name`` (and how many of its rows, the first of them) unless every value is finite.
+
+    min and max propagate NaN and expose +-inf, so the common (finite) case costs two reductions
+    and no temporary array; the rows are located only for the message.
+    """
+    if values.size == 0 or (np.isfinite(values.min()) and np.isfinite(values.max())):
+        return
+    bad = ~np.isfinite(values.reshape(values.shape[0], -1)).all(axis=1)
+    rows = np.flatnonzero(bad)
+    raise StoreError(f"{where}: {name} holds non-finite values (NaN or inf) in {rows.size} of its "
+                     f"{values.shape[0]} rows, first row {int(rows[0])}")
+
+
 def _read_all(arrays: Mapping[str, zarr.Array], where: str, prefix: str) -> dict[str, np.ndarray]:
     """Whole-array reads of ``arrays``, concurrently; :class:`StoreError` naming the first that fails."""
     names = list(arrays)
@@ -243,9 +259,23 @@ class ShardReader:
         try:
             return container[key]
         except KeyError:
+            if not self._on_disk(ref):
+                missing = ("listed in the store index but missing on disk: the store is damaged; "
+                           "`mob-builder repair` drops such entries")
             raise StoreError(f"{self.where(ref)}: {missing or shown + ' missing'}") from None
         except Exception as exc:
             raise StoreError(f"{self.where(ref)}: {shown} unreadable ({type(exc).__name__}: {exc})") from exc
+
+    def _on_disk(self, ref: ShardRef) -> bool:
+        """Whether the shard's own group exists (asked only once something inside it is missing, to tell
+        a damaged store, whose index lists a deleted shard, from a shard that lacks one part)."""
+        try:
+            self._root(ref.store)[f"{SHARDS_GROUP}/{ref.name}"]
+        except KeyError:
+            return False
+        except Exception:  # present but unreadable: the caller's own message says what is missing
+            return True
+        return True
 
     def _group(self, ref: ShardRef, path: str) -> zarr.Group:
         hint = " (run mob-builder windows)" if path == WINDOWS_GROUP else ""
@@ -298,7 +328,11 @@ class ShardReader:
         return ShardIndex(ref, first + within, np.repeat(offset[keep] + length[keep] - 1, per_run), arrays)
 
     def load(self, index: ShardIndex) -> ShardData:
-        """Read the shard's window arrays, volume columns and occupancy bits, each with one whole-array read."""
+        """Read the shard's window arrays, volume columns and occupancy bits, each with one whole-array read.
+
+        Every float input (:data:`FINITE_ARRAYS`, the volumes' origins and units) must be finite: a
+        :class:`StoreError` names the shard and the array otherwise, so ``skip_bad_shards`` skips it
+        like an unreadable shard instead of the batch's loss turning NaN."""
         ref, where = index.ref, self.where(index.ref)
         bits_name = f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"
         names = [f"{SEQUENCE_GROUP}/{c}" for c in VOLUME_COLUMNS] + [bits_name]
@@ -307,6 +341,10 @@ class ShardReader:
         windows = {n: values[f"{WINDOWS_GROUP}/{n}"] for n in DATA_ARRAYS}
         volumes = {c: values[f"{SEQUENCE_GROUP}/{c}"] for c in VOLUME_COLUMNS}
         bits = values[bits_name]
+        for name in FINITE_ARRAYS:
+            _check_finite(where, f"{WINDOWS_GROUP}/{name}", windows[name])
+        for name in ("occ_origin", "occ_unit"):
+            _check_finite(where, f"{SEQUENCE_GROUP}/{name}", volumes[name])
         rows = volumes["occ_offset"].shape[0]
         seq = windows["sequence"]
         if seq.size and (seq.min() < 0 or seq.max() >= rows):
@@ -543,7 +581,7 @@ class WindowDataset(IterableDataset):
     per batch; buffer_size: examples a worker's shuffle buffer holds before drawing (>= batch);
     goal_horizon: steps (0.1 s); rank/world_size: DDP position (default: torch.distributed if
     initialised, else 0/1); skip_bad_shards: log a warning and skip a shard whose windows are
-    missing or unreadable instead of raising :class:`StoreError`.
+    missing, unreadable or hold non-finite values instead of raising :class:`StoreError`.
     """
 
     def __init__(self, stores, *, split: str = "train", rollout: int = 4, batch_size: int = 256,
@@ -688,9 +726,12 @@ class WindowLoader(DataLoader):
             yield from super().__iter__()
             return
         self.dataset._begin(self.num_workers)
-        for batch in super().__iter__():
-            self.dataset._consume(batch)
-            yield batch
+        try:
+            for batch in super().__iter__():
+                self.dataset._consume(batch)
+                yield batch
+        except StoreError as exc:
+            raise StoreError(_worker_message(exc)) from exc
         self.dataset.set_epoch(self.dataset.epoch + 1)
 
     def state_dict(self) -> dict:
@@ -698,6 +739,15 @@ class WindowLoader(DataLoader):
 
     def load_state_dict(self, state: dict) -> None:
         self.dataset.load_state_dict(state)
+
+
+def _worker_message(exc: Exception) -> str:
+    """The message a DataLoader worker raised: the main process re-raises it as "Caught StoreError in
+    DataLoader worker ..." followed by the worker's whole traceback, whose last line holds it."""
+    text = str(exc)
+    marker = f"\n{type(exc).__module__}.{type(exc).__qualname__}: "
+    at = text.rfind(marker)
+    return text[at + len(marker):].strip() if text.startswith("Caught ") and at >= 0 else text
 
 
 def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
@@ -730,6 +780,8 @@ def load_stats(stores, storage_options: dict | None = None) -> dict[str, torch.T
                              f"this loader reads {FEATURE_LAYOUT_VERSION} (run mob-builder windows --force {path})")
         group = store.root[STATS_GROUP]
         values = {f"{k}_{s}": np.asarray(group[f"{k}_{s}"][...], np.float64) for k in FEATURE_WIDTHS for s in ("mean", "std")}
+        for name, value in values.items():  # NaN statistics would make every normalised input NaN
+            _check_finite(path, f"{STATS_GROUP}/{name}", value)
         parts.append((int(summary["train_windows"]), values))
     out = parts[0][1] if len(parts) == 1 else _pooled_stats(parts)
     return {k: torch.as_tensor(v, dtype=torch.float32) for k, v in out.items()}

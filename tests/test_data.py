@@ -247,6 +247,64 @@ def test_unreadable_array_names_the_shard_or_is_skipped(store, tmp_path, caplog)
     assert any(f"0/{names[1]}" in b["skipped_shards"] for b in batches)
 
 
+def write_array(path, name, change):
+    """Rewrite ``name`` (a path inside the store) with ``change(values)``, through zarr (valid chunks)."""
+    array = zarr.open_group(str(path), mode="r+")[name]
+    values = array[...]
+    change(values)
+    array[...] = values
+
+
+@pytest.mark.parametrize("array, value", [("x", np.nan), ("goal_world", np.inf), ("frame", -np.inf)])
+def test_non_finite_windows_name_the_shard_and_array_or_are_skipped(store, tmp_path, caplog, array, value):
+    path, names = copy_store(store, tmp_path)
+
+    def spoil(values):
+        values[7, ..., 1] = value  # one value of one window
+
+    write_array(path, f"shards/{names[3]}/windows/{array}", spoil)
+    with pytest.raises(StoreError, match=f"{path}: shard '{names[3]}': windows/{array} holds non-finite values "
+                                         r"\(NaN or inf\) in 1 of its \d+ rows, first row 7"):
+        list(WindowDataset(path, split="all", batch_size=50, buffer_size=100))
+    with caplog.at_level(logging.WARNING, logger="hoi_controller.data"):
+        batches = list(WindowDataset(path, split="all", batch_size=50, buffer_size=100, skip_bad_shards=True))
+    assert f"{names[3]}': windows/{array} holds non-finite" in caplog.text and "skipping" in caplog.text
+    assert set(keys_of(batches)) == {k for k in run_starts(store, "all") if k[1] != 3}
+    assert any(f"0/{names[3]}" in b["skipped_shards"] for b in batches)
+    assert all(torch.isfinite(b[key]).all() for b in batches for key in ("x", "h", "y", "frame", "goal_world"))
+
+
+@pytest.mark.parametrize("damage, reason", [("nan", "windows/y holds non-finite values"),
+                                           ("garbage", "cannot read windows/y")])
+def test_bad_shard_in_a_loader_worker_gives_the_plain_message(store, tmp_path, damage, reason):
+    """DataLoader re-raises a worker's error with the worker's traceback folded into its message:
+    the loader gives back the worker's own one-line message."""
+    path, names = copy_store(store, tmp_path)
+    if damage == "nan":
+        write_array(path, f"shards/{names[0]}/windows/y", lambda values: values.__setitem__((0, 0), np.nan))
+    else:
+        (path / "shards" / names[0] / "windows" / "y" / "c" / "0" / "0").write_bytes(b"\x00garbage" * 64)
+    loader = WindowLoader(WindowDataset(path, split="all", batch_size=50, buffer_size=100), num_workers=2)
+    with pytest.raises(StoreError) as err:
+        list(loader)
+    assert str(err.value).startswith(f"{path}: shard '{names[0]}': {reason}")
+    assert "\n" not in str(err.value) and "Traceback" not in str(err.value)
+
+
+def test_shard_missing_on_disk_says_the_store_is_damaged(store, tmp_path, caplog):
+    path, names = copy_store(store, tmp_path)
+    shutil.rmtree(path / "shards" / names[2])  # the index still lists it, with its windows
+    with pytest.raises(StoreError) as err:
+        list(WindowDataset(path, split="all", batch_size=50, buffer_size=100))
+    message = str(err.value)
+    assert message == (f"{path}: shard '{names[2]}': listed in the store index but missing on disk: the store is "
+                       "damaged; `mob-builder repair` drops such entries")
+    with caplog.at_level(logging.WARNING, logger="hoi_controller.data"):
+        keys = keys_of(WindowDataset(path, split="all", batch_size=50, buffer_size=100, skip_bad_shards=True))
+    assert "missing on disk" in caplog.text and "run mob-builder windows" not in caplog.text
+    assert set(keys) == {k for k in run_starts(store, "all") if k[1] != 2}
+
+
 def test_corrupt_windows_metadata_names_the_shard(store, tmp_path):
     path, names = copy_store(store, tmp_path)
     (path / "shards" / names[3] / "windows" / "zarr.json").write_text("{not json")
@@ -288,6 +346,9 @@ def test_load_stats(store, tmp_path):
     pooled = load_stats([store, store])
     assert all(torch.allclose(pooled[k], stats[k], atol=1e-5) for k in stats)
     path, _ = copy_store(store, tmp_path)
+    write_array(path, "stats/h_std", lambda values: values.__setitem__(3, np.nan))
+    with pytest.raises(StoreError, match=f"{path}: stats/h_std holds non-finite values"):
+        load_stats(path)
     shutil.rmtree(path / "stats")
     with pytest.raises(StoreError, match="run mob-builder windows"):
         load_stats(path)
