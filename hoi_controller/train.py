@@ -18,8 +18,12 @@ eta_min 1e-6), gradient clipping; bf16 autocast and optional ``torch.compile`` o
 multi-GPU and multi-node through ``torchrun`` (DDP; the loader splits shards by rank).
 Checkpoints hold model, optimiser, scheduler, loader position, every RNG state, the resolved
 config, the feature-layout version, the normalisation statistics and the code version, so
-``--resume`` continues exactly. A non-finite loss stops training naming the iteration and the
-batch; the last good checkpoint is kept.
+``--resume`` continues exactly. They hold only tensors, plain containers, strings and numbers, and
+are read with ``torch.load(weights_only=True)``: a file that needs anything else to load (a
+pickled callable, i.e. code) is refused naming the file and what it references. A shard with
+non-finite inputs stops training naming the shard and the array (``--skip-bad-shards`` skips it);
+a non-finite loss on finite inputs stops it naming the iteration and every shard of the batch.
+The last good checkpoint is kept either way.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import pickle
 import random
 import subprocess
 import sys
@@ -45,7 +50,7 @@ from hoi_controller.losses import controller_loss
 from hoi_controller.model import Controller
 from mob_builder import __version__
 from mob_builder.canonical_occupancy import canonical_occupancy, unpack_occupancy
-from mob_builder.errors import MobError
+from mob_builder.errors import MobError, StoreError
 from mob_builder.features import (
     FEATURE_LAYOUT_VERSION,
     TARGET_LAYOUT,
@@ -54,8 +59,11 @@ from mob_builder.features import (
     reframe_state,
 )
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: numpy's RNG state as a tensor and plain values (1 held a numpy array)
+READABLE_CHECKPOINTS = (1, CHECKPOINT_VERSION)
 KEEP_CHECKPOINTS = 3
+CHECKPOINT_KEYS = ("checkpoint_version", "step", "model", "optimizer", "scheduler", "loader", "rng", "config",
+                   "feature_layout_version", "stats")
 
 
 class TrainingError(MobError):
@@ -193,18 +201,48 @@ def rollout_losses(core: Controller, batch: dict, config: Config, sampling: floa
 
 # --- checkpoints ------------------------------------------------------------------------------
 
+def _numpy_reconstruct():
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # numpy < 2
+        from numpy.core.multiarray import _reconstruct
+    return _reconstruct
+
+
+#: the only globals a checkpoint may reference besides torch's own (tensors, plain containers): what
+#: the uint32 array of a format-1 checkpoint's numpy RNG state needs (array reconstructor, under
+#: numpy 1's and 2's module names; ndarray; dtype; the uint32 dtype class, which its state builds)
+LEGACY_NUMPY_GLOBALS = [(_numpy_reconstruct(), "numpy._core.multiarray._reconstruct"),
+                        (_numpy_reconstruct(), "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype,
+                        type(np.dtype(np.uint32))]
+ALLOWED_GLOBAL_NAMES = {"numpy._core.multiarray._reconstruct", "numpy.core.multiarray._reconstruct",
+                        "numpy.ndarray", "numpy.dtype"}
+
+
 def rng_state(generator: torch.Generator) -> dict:
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate(),
-             "generator": generator.get_state()}
+    """Every RNG state as tensors and plain values (what ``torch.load(weights_only=True)`` reads):
+    numpy's legacy state tuple as its parts (the MT19937 key, 624 uint32 values, as an int64 tensor)."""
+    kind, key, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"bit_generator": str(kind), "key": torch.from_numpy(key.astype(np.int64)), "pos": int(pos),
+                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+             "python": [int(version), [int(v) for v in internal], gauss_next], "generator": generator.get_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
 
 
 def set_rng_state(state: dict, generator: torch.Generator) -> None:
+    """Restore :func:`rng_state`'s states (also a format-1 checkpoint's numpy state tuple)."""
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    saved = state["numpy"]
+    if isinstance(saved, dict):
+        saved = (saved["bit_generator"], saved["key"].numpy().astype(np.uint32), saved["pos"], saved["has_gauss"],
+                 saved["cached_gaussian"])
+    np.random.set_state(saved)
+    version, internal, gauss_next = state["python"]
+    random.setstate((version, tuple(internal), gauss_next))
     generator.set_state(state["generator"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -226,14 +264,45 @@ def latest_checkpoint(out: Path) -> Path | None:
     return found[-1] if found else None
 
 
-def load_checkpoint(path: Path) -> dict:
+def _foreign_globals(path: Path) -> list[str]:
+    """Globals the file's pickle references beyond what a safe load allows (read from its opcodes, not run)."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise TrainingError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})") from exc
-    if payload.get("checkpoint_version") != CHECKPOINT_VERSION:
+        found = torch.serialization.get_unsafe_globals_in_checkpoint(path)
+    except Exception:
+        return []
+    return sorted(set(found) - ALLOWED_GLOBAL_NAMES)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """The checkpoint at ``path``, loaded with ``weights_only=True``: tensors, plain containers,
+    strings and numbers only, plus numpy's array reconstructors for format-1 files (never code).
+
+    Anything else (a file that is not a checkpoint, truncated, referencing other globals, of
+    another format or feature layout) raises one-line :class:`TrainingError` naming the file.
+    """
+    try:
+        with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        foreign = _foreign_globals(path)
+        if foreign:  # torch's own message suggests weights_only=False, which is exactly what we refuse
+            raise TrainingError(f"{path}: refused: it references {', '.join(foreign)}, which no hoi-train "
+                                "checkpoint holds (loading it could run code); delete it to resume from the "
+                                "checkpoint before") from None
+        raise TrainingError(f"{path}: not a readable checkpoint (its pickle is malformed or holds objects other "
+                            "than tensors, plain containers, strings and numbers)") from None
+    except Exception as exc:  # truncated, not a torch file, unreadable
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise TrainingError(f"{path}: not a readable checkpoint (truncated or not a torch file: "
+                            f"{type(exc).__name__}: {first})") from None
+    if not isinstance(payload, dict):
+        raise TrainingError(f"{path}: not a hoi-train checkpoint (it holds a {type(payload).__name__})")
+    if payload.get("checkpoint_version") not in READABLE_CHECKPOINTS:
         raise TrainingError(f"{path}: checkpoint format {payload.get('checkpoint_version')}, this code reads "
-                            f"{CHECKPOINT_VERSION}")
+                            f"{', '.join(map(str, READABLE_CHECKPOINTS))}")
+    missing = [key for key in CHECKPOINT_KEYS if key not in payload]
+    if missing:
+        raise TrainingError(f"{path}: not a complete hoi-train checkpoint (missing {', '.join(missing)})")
     if payload.get("feature_layout_version") != FEATURE_LAYOUT_VERSION:
         raise TrainingError(f"{path}: trained on feature layout v{payload.get('feature_layout_version')}, this code "
                             f"and its stores use v{FEATURE_LAYOUT_VERSION}; it cannot continue on them")
@@ -267,12 +336,25 @@ def batches(loader: WindowLoader) -> Iterator[dict]:
 
 
 def describe_batch(batch: dict, stores: list[str], dataset: WindowDataset) -> str:
-    parts = []
-    for i in range(min(4, batch["store"].shape[0])):
-        store, shard = int(batch["store"][i]), int(batch["shard"][i])
-        parts.append(f"{stores[store]} shard {dataset.shard_names[store][shard]} sequence row "
-                     f"{int(batch['sequence'][i])} window {int(batch['window'][i])}")
-    return "; ".join(parts) + (" ..." if batch["store"].shape[0] > 4 else "")
+    """Every distinct shard of the batch, grouped by store: ``<store>: shards 'a', 'b'; <store2>: ...``."""
+    pairs = sorted({(int(a), int(b)) for a, b in zip(batch["store"].tolist(), batch["shard"].tolist())})
+    by_store: dict[int, list[str]] = {}
+    for store, shard in pairs:
+        by_store.setdefault(store, []).append(repr(dataset.shard_names[store][shard]))
+    return "; ".join(f"{stores[store]}: shard{'s' if len(names) > 1 else ''} {', '.join(names)}"
+                     for store, names in by_store.items())
+
+
+def non_finite_inputs(batch: dict) -> list[str]:
+    """Float tensors of the batch (and its volumes' origins and units) holding NaN or inf."""
+    found = [key for key, value in batch.items()
+             if isinstance(value, torch.Tensor) and value.is_floating_point() and not torch.isfinite(value).all()]
+    volumes = batch.get("volumes")
+    for field in ("origins", "units"):
+        value = getattr(volumes, field, None)
+        if isinstance(value, torch.Tensor) and not torch.isfinite(value).all():
+            found.append(f"volumes.{field}")
+    return found
 
 
 def train(config: Config, options: RunOptions, log=print) -> dict:
@@ -312,12 +394,16 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
     scheduler = make_scheduler(optimizer, config)
     start = 0
     if payload:
-        model.load_state_dict(payload["model"])
-        optimizer.load_state_dict(payload["optimizer"])
-        scheduler.load_state_dict(payload["scheduler"])
-        loader.load_state_dict(payload["loader"])
-        set_rng_state(payload["rng"], generator)
-        start = int(payload["step"])
+        try:
+            model.load_state_dict(payload["model"])
+            optimizer.load_state_dict(payload["optimizer"])
+            scheduler.load_state_dict(payload["scheduler"])
+            loader.load_state_dict(payload["loader"])
+            set_rng_state(payload["rng"], generator)
+            start = int(payload["step"])
+        except (RuntimeError, ValueError, KeyError, TypeError, AttributeError) as exc:
+            first = (str(exc).strip().splitlines() or [""])[0]
+            raise TrainingError(f"{path}: does not fit this run ({type(exc).__name__}: {first})") from exc
     if options.compile:
         model.forward = torch.compile(model.forward)  # the network; the rollout around it stays eager
     runner: torch.nn.Module = Rollout(model, config)
@@ -353,9 +439,17 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
 
     stream = batches(loader)
     step = start
+
+    def kept() -> str:
+        return f"; last good checkpoint: {checkpoint}" if checkpoint else "; no checkpoint was written yet"
+
+    hint = "" if options.skip_bad_shards else " (--skip-bad-shards skips such shards)"
     try:
         while step < stop:
-            batch = to_device(next(stream), device)
+            try:
+                batch = to_device(next(stream), device)
+            except StoreError as exc:  # a shard with unreadable or non-finite windows, named by the loader
+                raise TrainingError(f"{exc}{hint}{kept()}") from exc
             sampling = t.sampling_probability(step)
             model.train()
             with autocast:
@@ -363,9 +457,12 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
             loss = terms["total"]
             if not torch.isfinite(loss):
                 where = describe_batch(batch, options.stores, dataset)
-                kept = f"; last good checkpoint: {checkpoint}" if checkpoint else "; no checkpoint was written yet"
                 bad = ", ".join(k for k, v in terms.items() if not torch.isfinite(v))
-                raise TrainingError(f"non-finite loss at iteration {step + 1} ({bad}); batch: {where}{kept}")
+                inputs = non_finite_inputs(batch)
+                said = (f"non-finite inputs in {', '.join(inputs)}" if inputs else
+                        "its inputs are finite, so the model or the loss diverged (a lower train.lr may help)")
+                raise TrainingError(f"non-finite loss at iteration {step + 1} ({bad}); {said}; "
+                                    f"{batch['x'].shape[0]} examples from {where}{kept()}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip if t.grad_clip > 0 else math.inf)

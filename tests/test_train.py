@@ -109,7 +109,7 @@ def test_checkpoint_of_another_feature_layout_is_refused(demo_store, tmp_path):
         run(demo_store, tmp_path / "run", 2, resume=True)
 
 
-def test_nan_loss_stops_naming_the_batch_and_keeps_the_last_good_checkpoint(demo_store, tmp_path):
+def test_non_finite_windows_stop_naming_the_shard_and_keep_the_last_good_checkpoint(demo_store, tmp_path):
     store = tmp_path / "mob.zarr"
     shutil.copytree(demo_store, store)
     run(store, tmp_path / "run", 2, "train.checkpoint_every=2")
@@ -123,7 +123,10 @@ def test_nan_loss_stops_naming_the_batch_and_keeps_the_last_good_checkpoint(demo
     with pytest.raises(TrainingError) as err:
         run(store, tmp_path / "run", 4, "train.checkpoint_every=2", resume=True)
     message = str(err.value)
-    assert "non-finite loss at iteration 3" in message and "shard" in message and "sequence row" in message
+    names = [entry["name"] for entry in root.attrs["mob_index"]["shards"]]
+    assert "non-finite loss" not in message  # found in the inputs, before any loss
+    assert any(f"{store}: shard {name!r}: windows/x holds non-finite values" in message for name in names), message
+    assert "--skip-bad-shards" in message
     assert str(good) in message
     assert latest_checkpoint(tmp_path / "run") == good and load_checkpoint(good)["step"] == 2
 
