@@ -3,7 +3,7 @@
 Quaternions are ``[..., 4]`` in ``(w, x, y, z)`` order. Axis-angle vectors are ``[..., 3]``
 radians (direction = axis, norm = angle). Matrices are ``[..., 3, 3]`` and act on column
 vectors (``p_world = R @ p_local``). The controller's 6D form and the batched torch versions
-live in :mod:`hoi_controller.geometry`.
+live in :mod:`mob_builder.geometry`.
 """
 
 from __future__ import annotations
@@ -126,6 +126,63 @@ def rotation_about_z(angle: float | np.ndarray) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     zero, one = np.zeros_like(c), np.ones_like(c)
     return np.stack([c, -s, zero, s, c, zero, zero, zero, one], -1).reshape(c.shape + (3, 3))
+
+
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def axis_rotation(axis: str, angle: float | np.ndarray) -> np.ndarray:
+    """Rotation matrix ``[..., 3, 3]`` of ``angle`` radians (right-handed) about coordinate
+    axis ``"x"``, ``"y"`` or ``"z"`` of the frame it acts in; ``angle`` is ``[...]``.
+
+    Computed as :func:`axis_angle_to_matrix` of ``angle * e_axis``, so it is bit-for-bit the
+    matrix a body model makes of the same axis-angle parameter (:func:`rotation_about_z` is the
+    closed form and agrees to rounding).
+    """
+    if axis not in _AXES:
+        raise ValueError(f"axis must be one of {tuple(_AXES)}, got {axis!r}")
+    angle = np.asarray(angle, dtype=np.float64)
+    aa = np.zeros(angle.shape + (3,))
+    aa[..., _AXES[axis]] = angle
+    return axis_angle_to_matrix(aa)
+
+
+def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation ``[3, 3]`` taking direction ``a`` ``[3]`` to direction ``b`` ``[3]``.
+
+    Neither needs unit length. Opposite directions have no unique smallest rotation: the half
+    turn is then taken about an axis perpendicular to ``a`` (built from ``a x y``, or ``a x x``
+    when ``a`` is nearly along y).
+    """
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis)
+    c = float(np.dot(a, b))
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [0.0, 1.0, 0.0] if abs(a[1]) < 0.9 else [1.0, 0.0, 0.0])
+        return axis_angle_to_matrix(perp / np.linalg.norm(perp) * np.pi)
+    return axis_angle_to_matrix(axis / s * np.arctan2(s, c))
+
+
+def body_root_rotation(heading: float | np.ndarray, pitch: float | np.ndarray = 0.0,
+                       yaw: float | np.ndarray = 0.0) -> np.ndarray:
+    """Root orientation ``[..., 3, 3]`` of an SMPL-family body facing world ``(cos h, sin h, 0)``.
+
+    The rest body faces +z of its own frame with y up and its left side at +x;
+    ``Rz(h + pi/2) @ Rx(pi/2)`` carries it to the z-up world facing ``heading`` (rad, ``[...]``).
+    ``pitch`` (positive leans forward, about body x) and ``yaw`` (about body y, positive turns
+    the left side backward) tilt the pelvis in the body frame first; both broadcast to
+    ``heading``'s shape.
+    """
+    heading = np.asarray(heading, dtype=np.float64)
+    shape = heading.shape
+    pitch = np.broadcast_to(np.asarray(pitch, dtype=np.float64), shape)
+    yaw = np.broadcast_to(np.asarray(yaw, dtype=np.float64), shape)
+    up = axis_rotation("x", np.full(shape, np.pi / 2))
+    return rotation_about_z(heading + np.pi / 2) @ up @ axis_rotation("y", yaw) @ axis_rotation("x", pitch)
 
 
 #: Rotation taking a y-up world to the z-up world: +90 degrees about +x (y -> z, z -> -y).
