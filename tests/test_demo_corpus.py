@@ -1,17 +1,21 @@
 """The embedded demo corpus: AMASS's exact file layout, deterministic, and physically plausible.
 
-The corpus is written once per module (n=24, about 7 s); every motion is then posed with the
-embedded mannequin on frames subsampled to about 10 FPS.
+The corpus is written once per module by ``mob-builder demo-corpus DIR --n 24 --seed 0``
+(about 7 s); every motion is then posed with the embedded mannequin on frames subsampled to
+about 10 FPS.
 """
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from mob_builder import demo
+from mob_builder.cli import app
 from mob_builder.conventions import BODY_JOINT_NAMES
 from mob_builder.motion import MotionSequence, from_flat_poses
 
@@ -36,14 +40,17 @@ def frame_rate(arrays: dict[str, np.ndarray]) -> float:
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory) -> tuple[Path, list[Path]]:
+    """The corpus root and its motion files (sorted), as the public command writes them."""
     root = tmp_path_factory.mktemp("demo24")
-    return root, demo.write_demo_corpus(root, n=24, seed=0)
+    result = CliRunner().invoke(app, ["demo-corpus", str(root), "--n", "24", "--seed", "0"])
+    assert result.exit_code == 0, result.output
+    return root, sorted(root.glob("*/*_poses.npz"))
 
 
 @pytest.fixture(scope="module")
-def posed(corpus) -> dict[Path, dict[str, np.ndarray]]:
+def posed(corpus, mannequin) -> dict[Path, dict[str, np.ndarray]]:
     """Per motion file: subsampled vertices' z range, joints, the time step and the kind."""
-    body = demo._default_body()
+    body = mannequin
     out = {}
     for path in corpus[1]:
         arrays = load(path)
@@ -155,22 +162,95 @@ def test_adapter_reads_motions_and_skips_shape_files(corpus):
 
 
 def test_deterministic_and_seeded(corpus, tmp_path):
-    _, paths = corpus
-    again = demo.write_demo_corpus(tmp_path / "again", n=4, seed=0)
-    assert [p.relative_to(tmp_path / "again") for p in again] == [p.relative_to(corpus[0]) for p in paths[:4]]
-    for a, b in zip(paths[:4], again):
+    root, _ = corpus
+    again = demo.write_demo_corpus(tmp_path / "again", n=4, seed=0, body=demo.DemoBody())
+    assert len(again) == 4
+    for b in again:  # file i does not depend on n: the first 4 files of n=24 again
+        a = root / b.relative_to(tmp_path / "again")
         first, second = load(a), load(b)
-        assert first.keys() == second.keys()
+        assert list(first) == list(second)
         for key in first:
             np.testing.assert_array_equal(first[key], second[key], err_msg=f"{a.name}:{key}")
             assert first[key].dtype == second[key].dtype
-    np.testing.assert_array_equal(load(corpus[0] / "DemoSubject01" / "shape.npz")["betas"],
+    np.testing.assert_array_equal(load(root / "DemoSubject01" / "shape.npz")["betas"],
                                   load(tmp_path / "again" / "DemoSubject01" / "shape.npz")["betas"])
     other = demo.write_demo_corpus(tmp_path / "other", n=2, seed=1)
-    for a, b in zip(paths[:2], other):
-        first, second = load(a), load(b)
+    for b in other:
+        first, second = load(root / b.relative_to(tmp_path / "other")), load(b)
         assert not np.array_equal(first["poses"], second["poses"])
         assert not np.array_equal(first["trans"], second["trans"])
+
+
+def array_digest(path: Path) -> str:
+    """sha256 (first 16 hex digits) over every array of an npz file, in stored order: key,
+    dtype, shape and raw bytes. Independent of the zip container, so only data changes count."""
+    digest = hashlib.sha256()
+    with np.load(path, allow_pickle=False) as data:
+        for key in data.files:
+            array = np.ascontiguousarray(data[key])
+            digest.update(f"{key}|{array.dtype.str}|{array.shape}\0".encode())
+            digest.update(array.tobytes())
+    return digest.hexdigest()[:16]
+
+
+#: The v1 demo corpus: ``mob-builder demo-corpus DIR --n 24 --seed 0`` as written by the
+#: single-module ``mob_builder/demo.py`` (commit 4a93978), hashed by :func:`array_digest`.
+#: Any change to the generated data must change this table deliberately (a new corpus version).
+V1_DEMO_CORPUS = {
+    "DemoSubject01/crouch_02_poses.npz": "def31cc43469f8f9",
+    "DemoSubject01/reach_03_poses.npz": "f939f1ea65846380",
+    "DemoSubject01/shape.npz": "9764eaeeaa2f14d9",
+    "DemoSubject01/sit_stand_01_poses.npz": "37f718fa2055090b",
+    "DemoSubject01/walk_arc_02_poses.npz": "7b9cadb17ab8d497",
+    "DemoSubject01/walk_scurve_03_poses.npz": "9809bbd935a4abfe",
+    "DemoSubject01/walk_straight_01_poses.npz": "4f052e8b7f66ab27",
+    "DemoSubject02/crouch_01_poses.npz": "9129619c080b16e4",
+    "DemoSubject02/reach_02_poses.npz": "7ef19562014d4607",
+    "DemoSubject02/shape.npz": "11bed08b31cab046",
+    "DemoSubject02/turn_in_place_03_poses.npz": "5a8b63eda48be5f7",
+    "DemoSubject02/walk_arc_01_poses.npz": "3ee8d983a4c06322",
+    "DemoSubject02/walk_scurve_02_poses.npz": "9be1cccd8f9681ad",
+    "DemoSubject02/walk_straight_04_poses.npz": "08e20b5446b39e81",
+    "DemoSubject03/reach_01_poses.npz": "2bec761c96dc84a1",
+    "DemoSubject03/shape.npz": "feb7a8148d61b2d5",
+    "DemoSubject03/sit_stand_03_poses.npz": "fafa665f2deafb10",
+    "DemoSubject03/turn_in_place_02_poses.npz": "654d8a0e2b94cd2e",
+    "DemoSubject03/walk_arc_04_poses.npz": "27114f73b892eb9d",
+    "DemoSubject03/walk_scurve_01_poses.npz": "a08ae40586b37896",
+    "DemoSubject03/walk_straight_03_poses.npz": "b30c9699c7e6c771",
+    "DemoSubject04/crouch_03_poses.npz": "1fa42d226080cdac",
+    "DemoSubject04/shape.npz": "af3404b8994a69c8",
+    "DemoSubject04/sit_stand_02_poses.npz": "b4bcdca5a7b91352",
+    "DemoSubject04/turn_in_place_01_poses.npz": "009a0875fc645613",
+    "DemoSubject04/walk_arc_03_poses.npz": "28e26c6e7d5d2ec1",
+    "DemoSubject04/walk_scurve_04_poses.npz": "a48cc5199b54ff9d",
+    "DemoSubject04/walk_straight_02_poses.npz": "430c831aba592d36",
+}
+
+
+def test_demo_corpus_is_the_v1_corpus(corpus):
+    root, _ = corpus
+    files = sorted(p for p in root.rglob("*") if p.is_file() and p.name != "demo_corpus.json")
+    assert {p.relative_to(root).as_posix(): array_digest(p) for p in files} == V1_DEMO_CORPUS
+
+
+def test_motions_use_the_body_they_are_given(mannequin):
+    """No hidden body: the given one poses every motion, its legs are measured once per DemoBody."""
+    calls = []
+
+    class Counting:
+        name = "counting"
+
+        def pose(self, seq, start, stop):
+            calls.append(seq.source)
+            return mannequin.pose(seq, start, stop)
+
+    body = demo.DemoBody(Counting())
+    first = demo.demo_motion("walk_straight", np.random.default_rng(2), 30.0, 2.5, body=body)
+    demo.demo_motion("walk_arc", np.random.default_rng(3), 30.0, 2.5, body=body)
+    assert calls == ["demo:rest", "demo:walk_straight", "demo:walk_arc"]
+    again = demo.demo_motion("walk_straight", np.random.default_rng(2), 30.0, 2.5, body=demo.DemoBody(mannequin))
+    np.testing.assert_array_equal(first["trans"], again["trans"])
 
 
 def test_demo_motion_api():
@@ -178,20 +258,11 @@ def test_demo_motion_api():
     assert set(out) == MOTION_KEYS | {"mocap_framerate"}
     assert out["poses"].shape == (91, 156) and out["trans"].shape == (91, 3)
     assert float(out["mocap_framerate"]) == 30.0
-    same = demo.demo_motion("walk_straight", np.random.default_rng(5), 30.0, 3.0)
+    same = demo.demo_motion("walk_straight", np.random.default_rng(5), 30.0, 3.0, body=demo.DemoBody())
     np.testing.assert_array_equal(out["poses"], same["poses"])
     np.testing.assert_array_equal(out["trans"], same["trans"])
     with pytest.raises(ValueError):
         demo.demo_motion("moonwalk", np.random.default_rng(0), 30.0, 3.0)
-
-
-def test_root_rotation_faces_heading():
-    # body +z (facing) -> world (cos h, sin h, 0); body +y (up) -> world +z; body +x (left) -> left
-    for heading in (0.0, 1.0, -2.5):
-        r = demo.root_rotation(np.array([heading]))[0]
-        np.testing.assert_allclose(r @ [0, 0, 1], [np.cos(heading), np.sin(heading), 0], atol=1e-12)
-        np.testing.assert_allclose(r @ [0, 1, 0], [0, 0, 1], atol=1e-12)
-        np.testing.assert_allclose(r @ [1, 0, 0], [-np.sin(heading), np.cos(heading), 0], atol=1e-12)
 
 
 # --------------------------------------------------------------------------- plausible motion
