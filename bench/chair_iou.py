@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from mob_builder.grid import VoxelGrid
+from mob_builder.scene_mesh import clean_scene_mesh, load_mesh, voxelize_mesh
 
-from mob_builder.grid import VoxelGrid  # noqa: E402
-from mob_builder.scene_mesh import clean_scene_mesh, load_mesh, voxelize_mesh  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]  # ../shared lies beside it
 
 
 def binvox_grid(path: Path) -> tuple[VoxelGrid, np.ndarray]:

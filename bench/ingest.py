@@ -11,25 +11,21 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from voxelize import baseline_voxelize  # bench/voxelize.py: a script's folder is first on its path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from bench.voxelize import baseline_voxelize  # noqa: E402
-from mob_builder.body import load_body_model  # noqa: E402
-from mob_builder.corpora import get_corpus  # noqa: E402
-from mob_builder.demo import write_demo_corpus  # noqa: E402
-from mob_builder.grid import VoxelGrid  # noqa: E402
-from mob_builder.process import VoxelSpec  # noqa: E402
-from mob_builder.resample import resample  # noqa: E402
-from mob_builder.voxelize import MotionVoxelizer  # noqa: E402
-from pipeline.ingest import ingest  # noqa: E402
+from mob_builder.body import load_body_model
+from mob_builder.corpora import get_corpus
+from mob_builder.demo import write_demo_corpus
+from mob_builder.grid import VoxelGrid
+from mob_builder.process import VoxelSpec
+from mob_builder.resample import resample
+from mob_builder.voxelize import MotionVoxelizer
+from pipeline.ingest import ingest
 
 
 def stage_profile(corpus: Path) -> dict:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -28,17 +27,13 @@ from multiprocessing.reduction import ForkingPickler
 from pathlib import Path
 
 import numpy as np
+import torch.multiprocessing  # registers the shared-memory tensor reductions
+import zarr
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import torch.multiprocessing  # noqa: E402 (registers the shared-memory tensor reductions)
-import zarr  # noqa: E402
-
-from hoi_controller import data  # noqa: E402
-from mob_builder.demo import write_demo_corpus  # noqa: E402
-from pipeline.ingest import ingest  # noqa: E402
-from pipeline.windows import build_windows  # noqa: E402
+from hoi_controller import data
+from mob_builder.demo import write_demo_corpus
+from pipeline.ingest import ingest
+from pipeline.windows import build_windows
 
 
 def build_store(folder: Path, n: int, workers: int) -> Path:

@@ -13,20 +13,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from hoi_controller.config import load_config  # noqa: E402
-from hoi_controller.data import WindowDataset, load_stats  # noqa: E402
-from hoi_controller.model import Controller  # noqa: E402
-from hoi_controller.train import Rollout, make_optimizer, to_device  # noqa: E402
+from hoi_controller.config import load_config
+from hoi_controller.data import WindowDataset, load_stats
+from hoi_controller.model import Controller
+from hoi_controller.train import Rollout, make_optimizer, to_device
 
 
 def demo_store(folder: Path) -> Path:

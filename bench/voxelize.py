@@ -15,15 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from mob_builder.body import load_body_model
+from mob_builder.corpora import get_corpus
+from mob_builder.grid import VoxelGrid
+from mob_builder.resample import resample
+from mob_builder.voxelize import MotionVoxelizer
 
-from mob_builder.body import load_body_model  # noqa: E402
-from mob_builder.corpora import get_corpus  # noqa: E402
-from mob_builder.grid import VoxelGrid  # noqa: E402
-from mob_builder.resample import resample  # noqa: E402
-from mob_builder.voxelize import MotionVoxelizer  # noqa: E402
-
+REPO = Path(__file__).resolve().parents[1]  # ../shared lies beside it
 WALK = REPO.parent / "shared/data/motion/amass/walk_female_120fps.npz"
 
 

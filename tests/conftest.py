@@ -9,14 +9,12 @@
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # tests/factories.py
 
 
 def require_shared() -> Path:

@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
-from factories import random_smplh_model, standing_poses
 
 from mob_builder.body import load_body_model
 from mob_builder.errors import BodyModelError
 from mob_builder.motion import MotionSequence, from_flat_poses
 from mob_builder.rotations import axis_angle_to_matrix
+from tests.factories import random_smplh_model, standing_poses
 
 
 def sequence(poses156, trans, betas=np.zeros(16), gender="female", family="smplh"):

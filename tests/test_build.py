@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
-from corpus_fixtures import fixture_modules
 from typer.testing import CliRunner
 
 from mob_builder.cli import app
@@ -19,6 +18,7 @@ from mob_builder.manifest import (
 )
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
+from tests.corpus_fixtures import fixture_modules
 
 MODULES = fixture_modules()
 PAPER = {name: module for name, module in MODULES.items() if get_corpus(name).paper_corpus}

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from corpus_fixtures import fixture_modules
 
 from mob_builder.corpora import get_corpus, list_corpora
 from mob_builder.corpora.common import relaxed_hand_pose
@@ -18,6 +17,7 @@ from mob_builder.errors import SkippedSource
 from mob_builder.rotations import axis_angle_to_matrix
 from mob_builder.store.reader import MobStore
 from pipeline.ingest import ingest
+from tests.corpus_fixtures import fixture_modules
 
 MODULES = fixture_modules()
 PAPER_CORPORA = {"amass", "gta_human", "flag3d", "circle", "fit3d", "grab", "aistpp", "arctic", "chi3d", "behave",

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from factories import walk_store
 
 from hoi_controller.data import WindowDataset, WindowLoader, load_stats
 from mob_builder.errors import StoreError
 from mob_builder.store.reader import MobStore
+from tests.factories import walk_store
 
 K = 4
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from factories import amass_npz
 
 from mob_builder.canonical_occupancy import (
     CELL_SIZE,
@@ -38,6 +37,7 @@ from mob_builder.rotations import (
     rotation_about_z,
 )
 from mob_builder.windows import sequence_windows
+from tests.factories import amass_npz
 
 
 @pytest.fixture(scope="module")

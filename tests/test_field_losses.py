@@ -576,9 +576,8 @@ def test_predicted_joints_layout():
 @pytest.fixture(scope="module")
 def gt_batch(tmp_path_factory):
     """Every window of two 2 s walks (and their mirrored copies) as one batch (step 0 of each)."""
-    from factories import walk_store
-
     from hoi_controller.data import WindowDataset
+    from tests.factories import walk_store
 
     out = walk_store(tmp_path_factory, 2, 60, walk=lambda i: 0.8 + 0.2 * i, mirror=True)
     batch = next(iter(WindowDataset(str(out), batch_size=4096, buffer_size=4096, rollout=0, split="all")))

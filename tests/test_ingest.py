@@ -9,13 +9,13 @@ import time
 import numpy as np
 import pytest
 import zarr
-from factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.cli import app
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
 from pipeline.ingest import ingest
+from tests.factories import amass_npz
 
 
 def write_bad_corpus(root):

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from factories import amass_npz
 
 from mob_builder.conventions import (
     BODY_JOINT_NAMES,
@@ -16,6 +15,7 @@ from mob_builder.splits import split_of
 from mob_builder.store.reader import MobStore
 from mob_builder.voxelize import MotionVoxelizer
 from pipeline.ingest import ingest
+from tests.factories import amass_npz
 
 
 def test_mirror_permutation_swaps_left_and_right():
@@ -27,9 +27,8 @@ def test_mirror_permutation_swaps_left_and_right():
 
 
 def test_mirrored_pose_joints_are_the_reflected_joints_with_labels_swapped():
-    from factories import StickBody
-
     from mob_builder.motion import MotionSequence
+    from tests.factories import StickBody
 
     body = StickBody()  # forward kinematics on an exactly symmetric skeleton, root at trans
     rng = np.random.default_rng(0)
@@ -79,7 +78,7 @@ def flip_against_revoxelized(tmp_path, body):
 
 def test_flipped_volume_equals_voxelizing_the_mirrored_motion(tmp_path):
     """On an exactly symmetric body, flipping the volume is a faithful mirror (< 1 % IoU loss)."""
-    from factories import StickBody
+    from tests.factories import StickBody
 
     iou, joint_error = flip_against_revoxelized(tmp_path, StickBody())
     assert iou > 0.99, iou

@@ -8,12 +8,12 @@ import textwrap
 import numpy as np
 import pytest
 import zarr
-from factories import amass_npz
 
 from mob_builder.store.reader import MobStore
 from mob_builder.store.schema import schema_table
 from mob_builder.store.validate import validate_store
 from pipeline.ingest import ingest
+from tests.factories import amass_npz
 
 PLAIN_READER = textwrap.dedent('''
     import json, sys

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 import trimesh
-from factories import amass_npz, box_mesh, winding_number
 
 from mob_builder.corpora import get_corpus
 from mob_builder.grid import VolumeTooLarge, VoxelGrid
 from mob_builder.process import VoxelSpec, process_sequence
 from mob_builder.rotations import rotation_about_z
 from mob_builder.voxelize import MotionVoxelizer, subdivide_to_unit, voxelize_frames
+from tests.factories import amass_npz, box_mesh, winding_number
 
 
 def brute_force(frames, faces, grid):
@@ -133,9 +133,9 @@ def test_subdivision_marks_every_voxel_a_big_triangle_crosses():
 def test_mannequin_frame_inside_matches_winding_number(mannequin):
     """On the real body mesh (29 overlapping parts), rule (2) equals libigl's winding number."""
     import igl
-    from factories import standing_poses
 
     from mob_builder.motion import MotionSequence, from_flat_poses
+    from tests.factories import standing_poses
 
     rng = np.random.default_rng(5)
     poses = standing_poses(3)

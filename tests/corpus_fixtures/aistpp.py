@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference, write_pickle
 from mob_builder.rotations import Y_UP_TO_Z_UP
+from tests.corpus_fixtures import Reference, walking_reference, write_pickle
 
 CORPUS = "aistpp"
 PERSONS = 1

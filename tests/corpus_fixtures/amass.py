@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "amass"
 PERSONS = 1

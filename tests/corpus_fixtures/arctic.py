@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "arctic"
 PERSONS = 1

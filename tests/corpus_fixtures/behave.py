@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
-from corpus_fixtures.proxd import midpoint_frame
 from mob_builder.rotations import Y_UP_TO_Z_UP
+from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures.proxd import midpoint_frame
 
 CORPUS = "behave"
 PERSONS = 1

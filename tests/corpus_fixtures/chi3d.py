@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
 from mob_builder.rotations import axis_angle_to_matrix
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "chi3d"
 PERSONS = 2

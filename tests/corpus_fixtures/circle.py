@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
 from mob_builder.rotations import Y_UP_TO_Z_UP
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "circle"
 PERSONS = 1

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
-from corpus_fixtures.proxd import midpoint_frame
 from mob_builder.rotations import Y_UP_TO_Z_UP, axis_angle_to_matrix
+from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures.proxd import midpoint_frame
 
 CORPUS = "egobody"
 PERSONS = 1  # each person of a recording is its own source (they share meta["capture"])

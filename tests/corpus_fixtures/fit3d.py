@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
 from mob_builder.rotations import axis_angle_to_matrix
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "fit3d"
 PERSONS = 1

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
 from mob_builder.corpora.flag3d import SMPL_REST_PELVIS
 from mob_builder.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "flag3d"
 PERSONS = 1

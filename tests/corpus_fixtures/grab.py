@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "grab"
 PERSONS = 1

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference, write_pickle
 from mob_builder.corpora.common import OPENCV_TO_Y_UP
 from mob_builder.rotations import Y_UP_TO_Z_UP
+from tests.corpus_fixtures import Reference, walking_reference, write_pickle
 
 CORPUS = "gta_human"
 PERSONS = 1

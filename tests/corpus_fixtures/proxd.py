@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference
 from mob_builder.rotations import (
     axis_angle_to_matrix,
     axis_angle_to_quat,
     quat_slerp,
     quat_to_axis_angle,
 )
+from tests.corpus_fixtures import Reference, walking_reference
 
 CORPUS = "proxd"
 PERSONS = 1

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from corpus_fixtures import Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import Reference, walking_reference, write_pickle
 
 CORPUS = "samp"
 PERSONS = 1
