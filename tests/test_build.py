@@ -18,10 +18,10 @@ from mob_builder.manifest import (
 )
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
-from tests.corpus_fixtures import fixture_modules
+from tests.corpus_fixtures import fixtures
 
-MODULES = fixture_modules()
-PAPER = {name: module for name, module in MODULES.items() if get_corpus(name).paper_corpus}
+FIXTURES = fixtures()
+PAPER = {name: fixture for name, fixture in FIXTURES.items() if get_corpus(name).paper_corpus}
 
 
 def test_corpora_command_lists_all_13_with_valid_manifests():
@@ -86,8 +86,8 @@ def data_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("mocap")
     manifest = load_build_manifest(MANIFEST_DIR / "mob.yaml")
     for entry in manifest.corpora:
-        module = MODULES[entry.name]
-        module.write(root / entry.path, module.references(np.random.default_rng(3)))
+        fixture = FIXTURES[entry.name]
+        fixture.write(root / entry.path, fixture.references(np.random.default_rng(3)))
     return root
 
 

@@ -6,31 +6,25 @@ z-up world, SMPL-X-style parameters) into the corpus's native conventions (y-up,
 rotation matrices, scaled translation...). The contract test reads it back through the
 adapter and checks that the adapter undoes exactly those conventions.
 
-A fixture module defines:
-
-* ``CORPUS``: the registry name; ``PERSONS``: sequences per source (2 for CHI3D...);
-* ``write(root, references) -> list[Path]``: writes sources under the corpus root ``root``
-  (one source per reference group) and returns what ``adapter.discover(root)`` must find;
-* ``references(rng) -> list[list[Reference]]``: the motions it writes, one inner list per
-  source (one Reference per person) at the corpus's native frame rate;
-* ``BAD``: ``{name: (writer(root) -> Path, expected reason substring)}`` bad-input variants;
-* optional ``CHECK_HANDS = False`` where the format cannot carry full hand poses (PCA hands),
-  ``GENDER_STORED = False`` where it stores no gender, ``FAMILIES`` where a corpus mixes
-  body-model families, ``SKIPPED`` names of files discover() finds that hold no motion.
+A fixture module declares what it writes and what the adapter must recover in one
+:class:`CorpusFixture` named ``FIXTURE`` (an unknown field is a ``TypeError`` at import, a
+missing ``FIXTURE`` an error in :func:`fixtures`); everything else in the module is its own.
 """
 
 from __future__ import annotations
 
 import importlib
 import pkgutil
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from mob_builder.rotations import (
     axis_angle_to_matrix,
+    body_root_rotation,
     matrix_to_axis_angle,
-    rotation_about_z,
 )
 
 
@@ -84,7 +78,7 @@ def walking_reference(rng: np.random.Generator, fps: float, num_frames: int = 24
     heading = rng.uniform(-np.pi, np.pi) if heading is None else heading
     t = np.arange(num_frames) / fps
     yaw = heading + 0.2 * np.sin(2 * np.pi * 0.5 * t)
-    root = rotation_about_z(yaw + np.pi / 2) @ axis_angle_to_matrix(np.array([np.pi / 2, 0.0, 0.0]))
+    root = body_root_rotation(yaw)
     body = rng.normal(scale=0.08, size=(num_frames, 21, 3))
     body[:, 15, 2] -= 1.2  # left shoulder (body joint 16): arm down
     body[:, 16, 2] += 1.2  # right shoulder
@@ -112,10 +106,66 @@ def write_pickle(path, data: object, protocol: int = 2):
     return path
 
 
-def fixture_modules() -> dict:
-    """Every fixture module of this package, by corpus name."""
+@dataclass(frozen=True)
+class CorpusFixture:
+    """One corpus's fixture: how to write it, and what the contract tests expect of its adapter.
+
+    * ``corpus``: the registry name (:func:`mob_builder.corpora.get_corpus`);
+    * ``references(rng) -> list[list[Reference]]``: the motions it writes, one inner list per
+      source (one Reference per person) at the corpus's native frame rate;
+    * ``write(root, references) -> list[Path]``: writes sources under the corpus root ``root``
+      (one source per reference group) and returns what ``adapter.discover(root)`` must find;
+    * ``bad``: ``{name: (writer(root) -> Path, expected reason substring)}`` bad-input variants;
+    * ``persons``: sequences (persons) each source holds, in ``write`` order: one number for
+      every source, or one per source (CHI3D: a two-person file, then a legacy one-person one);
+    * ``families``: body-model families the adapter may report where a corpus mixes them
+      (``None``: only the adapter's own ``family``);
+    * ``check_hands``: ``False`` where the format cannot carry full hand poses (PCA hands, SMPL);
+    * ``gender_stored``: ``False`` where the files store no gender to check;
+    * ``skipped``: names of files ``discover()`` finds that hold no motion (``SkippedSource``);
+    * ``options``: the corpus-wide options the adapter is made with (``None``: its defaults).
+    """
+
+    corpus: str
+    references: Callable[[np.random.Generator], list[list[Reference]]]
+    write: Callable[[Path, list[list[Reference]]], list[Path]]
+    bad: Mapping[str, tuple[Callable[[Path], Path], str]] = field(default_factory=dict)
+    persons: int | tuple[int, ...] = 1
+    families: tuple[str, ...] | None = None
+    check_hands: bool = True
+    gender_stored: bool = True
+    skipped: tuple[str, ...] = ()
+    options: Mapping[str, object] | None = None
+
+    def persons_per_source(self, sources: int) -> tuple[int, ...]:
+        """The declared person count of each of ``sources`` written sources."""
+        if isinstance(self.persons, int):
+            return (self.persons,) * sources
+        if len(self.persons) != sources:
+            raise ValueError(f"{self.corpus}: persons declares {len(self.persons)} sources, it wrote {sources}")
+        return tuple(self.persons)
+
+
+#: Module attributes the fixtures used to declare their contract with; now fields of FIXTURE.
+_OLD_CONTRACT_NAMES = ("CORPUS", "PERSONS", "OPTIONS", "SKIPPED", "FAMILIES", "CHECK_HANDS", "GENDER_STORED")
+
+
+def fixtures() -> dict[str, CorpusFixture]:
+    """Every fixture module's :class:`CorpusFixture`, by corpus name.
+
+    Each module must define ``FIXTURE``; one that still declares its contract as module
+    attributes (``PERSONS = 2``, ...) is refused rather than silently read with defaults.
+    """
     out = {}
     for info in pkgutil.iter_modules(__path__):
         module = importlib.import_module(f"{__name__}.{info.name}")
-        out[module.CORPUS] = module
+        fixture = getattr(module, "FIXTURE", None)
+        if not isinstance(fixture, CorpusFixture):
+            raise TypeError(f"{module.__name__} must define FIXTURE = CorpusFixture(...)")
+        stale = [name for name in _OLD_CONTRACT_NAMES if hasattr(module, name)]
+        if stale:
+            raise TypeError(f"{module.__name__}: {', '.join(stale)} belong in its CorpusFixture")
+        if fixture.corpus in out:
+            raise TypeError(f"{module.__name__}: a second fixture for corpus {fixture.corpus!r}")
+        out[fixture.corpus] = fixture
     return out

@@ -13,16 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
 
-CORPUS = "aistpp"
-PERSONS = 1
-CHECK_HANDS = False  # SMPL: no finger joints
-GENDER_STORED = False  # the adapter reports the fits' male model; nothing is stored
 Z_UP_TO_Y_UP = Y_UP_TO_Z_UP.T
 NAMES = ("gBR_sBM_cAll_d04_mBR0_ch01", "gJS_sFM_cAll_d02_mJS3_ch04")
 IGNORED = "gLH_sBM_cAll_d16_mLH1_ch03"
-SKIPPED = (f"{IGNORED}.pkl",)
 
 
 def references(rng: np.random.Generator) -> list[list[Reference]]:
@@ -82,3 +77,14 @@ BAD = {
     "wrong_shape": (_bad_shape, "smpl_poses must have 72 values per frame"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="aistpp",
+    references=references,
+    write=write,
+    bad=BAD,
+    check_hands=False,  # SMPL: no finger joints
+    gender_stored=False,  # the adapter reports the fits' male model; nothing is stored
+    skipped=(f"{IGNORED}.pkl",),
+)

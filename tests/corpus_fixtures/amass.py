@@ -7,11 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.corpus_fixtures import Reference, walking_reference
-
-CORPUS = "amass"
-PERSONS = 1
-FAMILIES = ("smplh", "smplx")  # SMPL+H G and SMPL-X N releases
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
 
 def references(rng: np.random.Generator) -> list[list[Reference]]:
@@ -59,5 +55,13 @@ BAD = {
     "wrong_rate": (_bad_rate, "missing frame rate"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
-#: sources discover() returns that hold no motion (skipped, not failed)
-SKIPPED = ("shape.npz",)
+
+
+FIXTURE = CorpusFixture(
+    corpus="amass",
+    references=references,
+    write=write,
+    bad=BAD,
+    families=("smplh", "smplx"),  # SMPL+H G and SMPL-X N releases
+    skipped=("shape.npz",),
+)

@@ -11,10 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
-CORPUS = "arctic"
-PERSONS = 1
 F = np.float32
 SUBJECTS = {"s01": "male", "s05": "female"}
 
@@ -96,3 +94,11 @@ BAD = {
     "wrong_shape": (_bad_shape, "left_hand_pose must have 45 values per frame"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="arctic",
+    references=references,
+    write=write,
+    bad=BAD,
+)

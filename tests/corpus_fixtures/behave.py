@@ -21,11 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 from tests.corpus_fixtures.proxd import midpoint_frame
-
-CORPUS = "behave"
-PERSONS = 1
 
 FPS = 30.0
 RELEASE = "behave-30fps-params-v1"
@@ -115,3 +112,11 @@ BAD = {
     "wrong_rate": (_bad_rate, "not the 30 fps release"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="behave",
+    references=references,
+    write=write,
+    bad=BAD,
+)

@@ -15,11 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import axis_angle_to_matrix
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
-CORPUS = "chi3d"
-PERSONS = 2
-GENDER_STORED = False
 CAMERAS = ("50591643", "58860488", "60457274", "65906101")
 
 
@@ -101,3 +98,13 @@ BAD = {
     "wrong_shape": (_bad_shape, "body_pose[0] must be [12, 21, 3, 3]"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="chi3d",
+    references=references,
+    write=write,
+    bad=BAD,
+    persons=(2, 1),  # Grab 4 holds both persons, Push 2 is a legacy one-person file
+    gender_stored=False,
+)

@@ -13,10 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
-CORPUS = "circle"
-PERSONS = 1
 FPS = 120.0
 
 
@@ -73,3 +71,11 @@ BAD = {
     "wrong_rate": (_bad_rate, "mocap_frame_rate must be one positive number"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="circle",
+    references=references,
+    write=write,
+    bad=BAD,
+)

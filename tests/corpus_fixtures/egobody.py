@@ -17,12 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import Y_UP_TO_Z_UP, axis_angle_to_matrix
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 from tests.corpus_fixtures.proxd import midpoint_frame
-
-CORPUS = "egobody"
-PERSONS = 1  # each person of a recording is its own source (they share meta["capture"])
-CHECK_HANDS = False  # 12 PCA coefficients per hand
 
 FPS = 30.0
 REC = "recording_20210911_S03_S08_01"
@@ -158,3 +154,13 @@ BAD = {
     "truncated": (_bad_truncated, "cannot read file"),
     "too_many_missing": (_bad_missing_frames, "too many missing frames"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="egobody",
+    references=references,
+    write=write,
+    bad=BAD,
+    persons=1,  # each person of a recording is its own source (they share meta["capture"])
+    check_hands=False,  # 12 PCA coefficients per hand
+)

@@ -14,11 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import axis_angle_to_matrix
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
-CORPUS = "fit3d"
-PERSONS = 1
-GENDER_STORED = False  # SMPL-X neutral, no gender key
 FPS = 50.0
 CAMERA = "50591643"
 
@@ -93,3 +90,12 @@ BAD = {
     "wrong_shape": (_bad_shape, "body_pose must be [T, 21, 3, 3] rotation matrices"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="fit3d",
+    references=references,
+    write=write,
+    bad=BAD,
+    gender_stored=False,  # SMPL-X neutral, no gender key
+)

@@ -17,12 +17,8 @@ import numpy as np
 
 from mob_builder.corpora.flag3d import SMPL_REST_PELVIS
 from mob_builder.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
-CORPUS = "flag3d"
-PERSONS = 1
-GENDER_STORED = False
-CHECK_HANDS = False  # SMPL: no finger joints (the adapter poses flat hands)
 FPS = 30.0
 
 
@@ -127,3 +123,13 @@ BAD = {
     "wrong_shape": (_bad_shape, "poses must have 72 values per frame"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="flag3d",
+    references=references,
+    write=write,
+    bad=BAD,
+    check_hands=False,  # SMPL: no finger joints (the adapter poses flat hands)
+    gender_stored=False,
+)

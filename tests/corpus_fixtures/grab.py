@@ -12,10 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.corpus_fixtures import Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
-CORPUS = "grab"
-PERSONS = 1
 F = np.float32
 
 
@@ -103,3 +101,11 @@ BAD = {
     "wrong_rate": (_bad_rate, "framerate must be one positive number"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="grab",
+    references=references,
+    write=write,
+    bad=BAD,
+)

@@ -17,14 +17,8 @@ import numpy as np
 
 from mob_builder.corpora.common import OPENCV_TO_Y_UP
 from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
 
-CORPUS = "gta_human"
-PERSONS = 1
-FAMILIES = ("smpl", "smplx")  # v1 SMPL, v2 SMPL-X
-CHECK_HANDS = False  # v1 has no fingers; v2 stores 24 PCA coefficients per hand
-GENDER_STORED = False  # is_male is stored, but the fits are posed with the neutral model
-SKIPPED = ("154132.npz",)  # v2 person with is_valid_smplx = False
 FPS = 15.0
 
 #: Camera to (z-up) world rotation of the adapter, and where the fixture's camera stands.
@@ -122,3 +116,15 @@ BAD = {
     "wrong_shape": (_bad_shape, "body_pose must have 69 values per frame"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="gta_human",
+    references=references,
+    write=write,
+    bad=BAD,
+    families=("smpl", "smplx"),  # v1 SMPL, v2 SMPL-X
+    check_hands=False,  # v1 has no fingers; v2 stores 24 PCA coefficients per hand
+    gender_stored=False,  # is_male is stored, but the fits are posed with the neutral model
+    skipped=("154132.npz",),  # v2 person with is_valid_smplx = False
+)

@@ -20,11 +20,7 @@ from mob_builder.rotations import (
     quat_slerp,
     quat_to_axis_angle,
 )
-from tests.corpus_fixtures import Reference, walking_reference
-
-CORPUS = "proxd"
-PERSONS = 1
-CHECK_HANDS = False  # 12 PCA coefficients per hand
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
 
 FPS = 30.0
 #: T_world<-camera per scene: a camera 1.2-1.4 m above the scan floor, tilted down, turned about z.
@@ -151,3 +147,12 @@ BAD = {
     "truncated": (_bad_truncated, "cannot read file"),
     "too_many_missing": (_bad_missing_frames, "too many missing frames"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="proxd",
+    references=references,
+    write=write,
+    bad=BAD,
+    check_hands=False,  # 12 PCA coefficients per hand
+)

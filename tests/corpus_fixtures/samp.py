@@ -9,10 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.corpus_fixtures import Reference, walking_reference, write_pickle
-
-CORPUS = "samp"
-PERSONS = 1
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
 
 FPS = 120.0
 
@@ -70,3 +67,11 @@ BAD = {
     "wrong_rate": (_bad_rate, "mocap_framerate must be one positive number"),
     "truncated": (_bad_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="samp",
+    references=references,
+    write=write,
+    bad=BAD,
+)

@@ -10,12 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import Reference, walking_reference, write_pickle
-
-CORPUS = "smplx_dict"
-PERSONS = 1
-OPTIONS = {"up": "y"}  # the corpus-wide option the adapter is made with
-GENDER_STORED = False
+from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
 
 
 def references(rng: np.random.Generator) -> list[list[Reference]]:
@@ -71,3 +66,13 @@ BAD = {
                     "body_pose must have 63 values per frame"),
     "truncated": (_truncated, "cannot read file"),
 }
+
+
+FIXTURE = CorpusFixture(
+    corpus="smplx_dict",
+    references=references,
+    write=write,
+    bad=BAD,
+    gender_stored=False,
+    options={"up": "y"},  # the corpus-wide option the adapter is made with
+)
