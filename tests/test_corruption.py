@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from factories import amass_npz
+from tests.factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.cli import app

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from factories import random_smplh_model, walk_store
+from tests.factories import random_smplh_model, walk_store
 from typer.testing import CliRunner
 
 import hoi_controller.train as train_module

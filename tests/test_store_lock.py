@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import zarr
-from factories import amass_npz
+from tests.factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.cli import app

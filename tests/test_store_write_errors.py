@@ -6,7 +6,7 @@ import os
 import pickle
 
 import pytest
-from factories import amass_npz
+from tests.factories import amass_npz
 from typer.testing import CliRunner
 from zarr.storage import LocalStore
 

@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 import zarr
-from factories import walk_store
+from tests.factories import walk_store
 
 import mob_builder.windows as windows_module
 import pipeline.windows as pipeline_windows
