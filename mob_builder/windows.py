@@ -59,7 +59,8 @@ from mob_builder.store.schema import (
     SEQUENCE_GROUP,
     SHARDS_GROUP,
 )
-from mob_builder.store.writer import COMPRESSOR, now
+from mob_builder.store.validate import check_frames
+from mob_builder.store.writer import ARRAY_CONFIG, COMPRESSOR, now
 
 WINDOWS_GROUP = "windows"
 ATTR_WINDOWS = "mob_windows"
@@ -200,7 +201,7 @@ def _array(group, name, values, dims):
     chunk = (max(1, min(rows, WINDOW_CHUNK)),) + values.shape[1:]
     shard = (chunk[0] * max(1, math.ceil(rows / chunk[0])),) + values.shape[1:]
     array = group.create_array(name, shape=values.shape, dtype=values.dtype, chunks=chunk, shards=shard,
-                               compressors=COMPRESSOR, dimension_names=dims)
+                               compressors=COMPRESSOR, dimension_names=dims, config=ARRAY_CONFIG)
     if rows:
         array[...] = values
 
@@ -224,8 +225,10 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
     table = {k: np.asarray(seq[k][...]) for k in ("frame_offset", "frame_count", "occ_offset", "occ_nbytes",
                                                    "occ_shape", "occ_origin", "occ_unit", "foot_rest_height",
                                                    "mirrored", "split")}
-    joints_all = np.asarray(group[FRAME_GROUP]["joints"][...])
-    poses_all = np.asarray(group[FRAME_GROUP]["poses"][...])
+    frames = {k: np.asarray(group[FRAME_GROUP][k][...]) for k in ("poses", "trans", "joints")}
+    # corrupt or implausible motion must not become windows and statistics that then pass
+    check_frames(frames, f"{store_path}: {SHARDS_GROUP}/{shard}", table["frame_offset"])
+    joints_all, poses_all = frames["joints"], frames["poses"]
     bits = np.asarray(group[f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"][...])
     merged: dict[str, list] = {}
     runs = []
@@ -280,7 +283,7 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
     created = now()
     wg.attrs.update({ATTR_WINDOWS: dict(summary, contact_rule="soft" if soft_contacts else "hard", cells=CELLS,
                                         cell_size=CELL_SIZE, occupancy_bytes=PACKED_BYTES, created=created,
-                                        complete=True)})
+                                        all_chunks_stored=True, complete=True)})
     return {"shard": shard, **summary, "group": target, "created": created}
 
 

@@ -243,3 +243,21 @@ def test_repair_drops_damaged_shards_and_ingest_restores_exactly_them(built, win
     usage = run_cli("repair", tmp_path / "no-such.zarr")
     assert usage.exit_code == 2 and "not a readable" in usage.output
     assert os.path.isdir(store / "shards" / kept / "frame")
+
+
+def test_windows_refuse_implausible_motion_and_keep_the_previous_windows(windowed, tmp_path):
+    """`windows --force` over corrupt-but-decodable motion fails naming the shard and array, and
+    writes nothing into windows or statistics (the previous ones stay in use)."""
+    store, (first, second, _) = copy_of(windowed, tmp_path)
+    before = MobStore(str(store))
+    joints = zarr.open_array(str(store / "shards" / second / "frame" / "joints"), mode="r+")
+    shifted = joints[...]
+    shifted[..., 2] += np.float32(3e21)
+    joints[...] = shifted
+    result = run_cli("windows", store, "--force", "--workers", "0", "--no-progress")
+    assert result.exit_code != 0
+    assert f"shards/{second}/frame/joints: row 0" in result.output, result.output
+    after = MobStore(str(store))
+    assert after.attrs["mob_window_stats"] == before.attrs["mob_window_stats"]
+    assert [e["windows"] for e in after.index] == [e["windows"] for e in before.index]
+    assert sorted(p.name for p in (store / "shards" / second).iterdir() if p.name.startswith("windows")) == ["windows"]
