@@ -26,6 +26,8 @@ from mob_builder.errors import SkippedSource, SourceError
 from mob_builder.motion import MotionSequence, from_flat_poses
 
 RATE_KEYS = ("mocap_framerate", "mocap_frame_rate")
+#: The members read; the rest (SMPL-X releases add markers, latent vids as object arrays...) are not.
+KEYS = ("poses", "trans", "betas", "gender", "surface_model_type", *RATE_KEYS)
 
 
 def amass_frame_rate(arrays: dict[str, np.ndarray], path: Path) -> float:
@@ -48,14 +50,14 @@ class AmassAdapter(CorpusAdapter):
     mirror = False  # the paper mirrors every corpus except AMASS
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
-        arrays = read_npz(path)
+        arrays = read_npz(path, optional=KEYS)
         source = self.relative(path, root)
         if "poses" not in arrays:
             if "betas" in arrays and "trans" not in arrays:
                 raise SkippedSource(path, "body-shape file (betas and gender only, no poses)")
-            raise SourceError(path, f"missing key 'poses' (keys present: {sorted(arrays)})")
+            raise SourceError(path, f"missing key 'poses' (keys present: {list(arrays.members)})")
         if "trans" not in arrays:
-            raise SourceError(path, f"missing key 'trans' (keys present: {sorted(arrays)})")
+            raise SourceError(path, f"missing key 'trans' (keys present: {list(arrays.members)})")
         poses = np.asarray(arrays["poses"])
         width = poses.shape[1] if poses.ndim == 2 else None
         family = "smplx" if width == 165 else "smplh"

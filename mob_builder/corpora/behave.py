@@ -133,7 +133,8 @@ class BehaveAdapter(CorpusAdapter):
         return [seq]
 
     def _read_npz(self, path: Path):
-        arrays = read_npz(path, allow_objects=True)  # frame_times may be an object array
+        arrays = read_npz(path, required=("poses", "trans", "betas"), optional=("frame_times",),
+                          allow_objects=True)  # frame_times may be an object array
         poses = frames_array(require(arrays, "poses", path), path, "poses", 156)
         trans = frames_array(require(arrays, "trans", path), path, "trans", 3)
         betas = frames_array(require(arrays, "betas", path), path, "betas")

@@ -54,7 +54,7 @@ class CircleAdapter(CorpusAdapter):
     mirror = True
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
-        arrays = read_npz(path)  # npz, loaded eagerly without pickles
+        arrays = read_npz(path, required=("poses", "trans", "betas", "mocap_frame_rate", "gender"))
         poses = frames_array(require(arrays, "poses", path), path, "poses")
         if poses.ndim != 2 or poses.shape[1] not in POSE_WIDTHS:
             raise SourceError(path, f"poses must be [N, 165] (SMPL-X) or [N, 156], got shape {list(poses.shape)}")

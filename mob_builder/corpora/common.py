@@ -77,7 +77,7 @@ def relaxed_hand_pose() -> np.ndarray:
 def require(mapping: dict, key: str, path: Path | str, what: str = "file") -> object:
     """``mapping[key]`` or a SourceError naming the file, the key and the keys present."""
     if key not in mapping:
-        keys = sorted(map(str, mapping)) if hasattr(mapping, "keys") else []
+        keys = sorted(map(str, getattr(mapping, "members", mapping))) if hasattr(mapping, "keys") else []
         raise SourceError(path, f"missing key {key!r} in {what} (keys present: {keys})")
     return mapping[key]
 

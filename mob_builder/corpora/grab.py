@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.corpora.base import CorpusAdapter, guarded_read, register_corpus
+from mob_builder.corpora.base import CorpusAdapter, register_corpus
 from mob_builder.corpora.common import frames_array, number, relaxed_hand_pose, require
-from mob_builder.corpora.readers import read_npz
+from mob_builder.corpora.readers import read_npy, read_npz
 from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence, from_flat_poses
 
@@ -64,7 +64,8 @@ class GrabAdapter(CorpusAdapter):
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         path = Path(path)
-        data = read_npz(path, allow_objects=True, unwrap=True)  # GRAB's parse_npz
+        data = read_npz(path, required=("body",), optional=("gender", "sbj_id", "obj_name", "n_frames", "framerate"),
+                        allow_objects=True, unwrap=True)  # GRAB's parse_npz; lhand, object, contact... unread
         source = self.relative(path, root)
         body = require(data, "body", path)
         if not isinstance(body, dict):
@@ -92,7 +93,7 @@ class GrabAdapter(CorpusAdapter):
             raise SourceError(path, f"n_frames is {int(number(data['n_frames'], path, 'n_frames'))} but "
                                     f"{where}['transl'] has {t} frames")
         if "framerate" not in data:
-            raise SourceError(path, f"missing frame rate: key 'framerate' absent (keys present: {sorted(data)})")
+            raise SourceError(path, f"missing frame rate: key 'framerate' absent (keys present: {list(data.members)})")
         fps = number(data["framerate"], path, "framerate")
         if not np.isfinite(fps) or fps <= 0:
             raise SourceError(path, f"framerate must be one positive number, got {fps}")
@@ -123,7 +124,7 @@ class GrabAdapter(CorpusAdapter):
             for base in dict.fromkeys((grab_root, Path(root))):
                 file = Path(base) / rel
                 if file.is_file():
-                    values = guarded_read(file, lambda f=file: np.load(f, allow_pickle=False))
+                    values = read_npy(file)
                     betas = np.asarray(values, dtype=np.float64).reshape(-1)
                     if betas.size == 0 or not np.isfinite(betas).all():
                         raise SourceError(file, f"betas file holds {betas.size} values, some non-finite or none")

@@ -138,7 +138,8 @@ class GtaHumanAdapter(CorpusAdapter):
         return self._sequence(path, root, flat, "smpl", transl, betas, meta)
 
     def _read_v2(self, path: Path, root: Path) -> MotionSequence:
-        data = read_npz(path)
+        data = read_npz(path, required=("is_valid_smplx",),
+                        optional=("global_orient", "body_pose", "transl", "betas", "is_male"))
         capture, person = _capture_and_person(path)
         valid = _scalar(require(data, "is_valid_smplx", path))
         if not bool(valid):

@@ -36,13 +36,16 @@ from mob_builder.motion import MotionSequence
 RATE_KEYS = ("mocap_framerate", "mocap_frame_rate", "fps", "framerate")
 ALIASES = {"global_orient": ("global_orient", "root_orient"), "body_pose": ("body_pose", "pose_body"),
            "transl": ("transl", "trans")}
+#: The members of an npz that are read (expression, jaw pose and the rest are not).
+NPZ_KEYS = (*(name for names in ALIASES.values() for name in names), "left_hand_pose", "right_hand_pose", "betas",
+            "gender", *RATE_KEYS)
 
 
 def _first(data: dict, key: str, path: Path) -> object:
     for name in ALIASES[key]:
         if name in data:
             return data[name]
-    raise SourceError(path, f"missing key {key!r} (or {', '.join(ALIASES[key][1:])}); keys present: {sorted(data)}")
+    raise SourceError(path, f"missing key {key!r} (or {', '.join(ALIASES[key][1:])}); keys present: {sorted(getattr(data, 'members', data))}")
 
 
 @register_corpus
@@ -67,7 +70,8 @@ class SmplxDictAdapter(CorpusAdapter):
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         path = Path(path)
-        data = read_npz(path, unwrap=True) if path.suffix == ".npz" else load_pickle(path, expect=dict)
+        data = read_npz(path, optional=NPZ_KEYS, unwrap=True) if path.suffix == ".npz" else \
+            load_pickle(path, expect=dict)
         orient = frames_array(_first(data, "global_orient", path), path, "global_orient", 3)
         body = frames_array(_first(data, "body_pose", path), path, "body_pose", 63)
         transl = frames_array(_first(data, "transl", path), path, "transl", 3)

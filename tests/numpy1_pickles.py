@@ -1,0 +1,143 @@
+"""Real pickles written by numpy 1.26.4 (Python 3.11) of :func:`sample_objects`, protocols 2, 4, 5.
+
+Corpora were pickled with numpy 1.x, whose globals live in ``numpy.core`` (``numpy.core.multiarray
+._reconstruct`` / ``scalar``, ``numpy.core.numeric._frombuffer`` at protocol 5); numpy 2 writes
+``numpy._core``. These inputs were made once with ``pip install numpy==1.26.4`` and
+``base64.b64encode(pickle.dumps(sample_objects(), protocol=p))``; the test compares what they load to
+:func:`sample_objects` run under the installed numpy.
+"""
+
+from __future__ import annotations
+
+import base64
+from collections import OrderedDict
+
+import numpy as np
+
+
+def sample_objects() -> dict:
+    """Arrays, dtypes and scalars of every kind a corpus pickle holds (small, deterministic)."""
+    return {
+        "f8": np.arange(6, dtype=np.float64).reshape(2, 3) / 7,
+        "f4_fortran": np.asfortranarray(np.arange(6, dtype=np.float32).reshape(2, 3)),
+        "f2_big_endian": np.arange(3, dtype=">f2"),
+        "i1_u2_i4_u8": [np.arange(3, dtype=d) for d in ("i1", "u2", "i4", "u8")],
+        "i8_empty": np.zeros((0, 3), np.int64),
+        "c16": np.array([1 + 2j]),
+        "bool": np.array([True, False]),
+        "U": np.array(["female", "male"]),
+        "S": np.array([b"neutral"]),
+        "structured": np.array([(1.5, [1, 2])], dtype=[("a", "<f4"), ("b", "<i8", (2,))]),
+        "objects": np.array([{"gender": "male"}, None], dtype=object),
+        "dict_0d": np.array({"transl": np.zeros((2, 3))}, dtype=object),
+        "scalars": [np.float64(0.5), np.float32(2.0), np.int64(-3), np.bool_(True), np.str_("female"), np.bytes_(b"m")],
+        "dtypes": [np.dtype("f8"), np.dtype(">i4"), np.dtype("U5"), np.dtype([("x", "<f4")])],
+        "containers": [{1, 2}, frozenset({3}), OrderedDict(a=1), b"raw", bytearray(b"ba"), complex(1, 2), (1, "x")],
+    }
+
+
+_PICKLES = {
+    2: (
+        "gAJ9cQAoWAIAAABmOHEBY251bXB5LmNvcmUubXVsdGlhcnJheQpfcmVjb25zdHJ1Y3QKcQJjbnVtcHkKbmRhcnJheQpxA0sAhXEE"
+        "Y19jb2RlY3MKZW5jb2RlCnEFWAEAAABicQZYBgAAAGxhdGluMXEHhnEIUnEJh3EKUnELKEsBSwJLA4ZxDGNudW1weQpkdHlwZQpx"
+        "DVgCAAAAZjhxDomIh3EPUnEQKEsDWAEAAAA8cRFOTk5K/////0r/////SwB0cRJiiWgFWEMAAAAAAAAAAAAAAMKSJEnCkiRJw4I/"
+        "wpIkScKSJEnDkj/Dm8K2bcObwrZtw5s/wpIkScKSJEnDoj/Ct23Dm8K2bcObw6Y/cRNoB4ZxFFJxFXRxFmJYCgAAAGY0X2ZvcnRy"
+        "YW5xF2gCaANLAIVxGGgJh3EZUnEaKEsBSwJLA4ZxG2gNWAIAAABmNHEciYiHcR1ScR4oSwNoEU5OTkr/////Sv////9LAHRxH2KI"
+        "aAVYGwAAAAAAAAAAAEBAAADCgD8AAMKAQAAAAEAAAMKgQHEgaAeGcSFScSJ0cSNiWA0AAABmMl9iaWdfZW5kaWFucSRoAmgDSwCF"
+        "cSVoCYdxJlJxJyhLAUsDhXEoaA1YAgAAAGYycSmJiIdxKlJxKyhLA1gBAAAAPnEsTk5OSv////9K/////0sAdHEtYoloBVgGAAAA"
+        "AAA8AEAAcS5oB4ZxL1JxMHRxMWJYCwAAAGkxX3UyX2k0X3U4cTJdcTMoaAJoA0sAhXE0aAmHcTVScTYoSwFLA4VxN2gNWAIAAABp"
+        "MXE4iYiHcTlScTooSwNYAQAAAHxxO05OTkr/////Sv////9LAHRxPGKJaAVYAwAAAAABAnE9aAeGcT5ScT90cUBiaAJoA0sAhXFB"
+        "aAmHcUJScUMoSwFLA4VxRGgNWAIAAAB1MnFFiYiHcUZScUcoSwNoEU5OTkr/////Sv////9LAHRxSGKJaAVYBgAAAAAAAQACAHFJ"
+        "aAeGcUpScUt0cUxiaAJoA0sAhXFNaAmHcU5ScU8oSwFLA4VxUGgNWAIAAABpNHFRiYiHcVJScVMoSwNoEU5OTkr/////Sv////9L"
+        "AHRxVGKJaAVYDAAAAAAAAAABAAAAAgAAAHFVaAeGcVZScVd0cVhiaAJoA0sAhXFZaAmHcVpScVsoSwFLA4VxXGgNWAIAAAB1OHFd"
+        "iYiHcV5ScV8oSwNoEU5OTkr/////Sv////9LAHRxYGKJaAVYGAAAAAAAAAAAAAAAAQAAAAAAAAACAAAAAAAAAHFhaAeGcWJScWN0"
+        "cWRiZVgIAAAAaThfZW1wdHlxZWgCaANLAIVxZmgJh3FnUnFoKEsBSwBLA4ZxaWgNWAIAAABpOHFqiYiHcWtScWwoSwNoEU5OTkr/"
+        "////Sv////9LAHRxbWKJY19fYnVpbHRpbl9fCmJ5dGVzCnFuKVJxb3RxcGJYAwAAAGMxNnFxaAJoA0sAhXFyaAmHcXNScXQoSwFL"
+        "AYVxdWgNWAMAAABjMTZxdomIh3F3UnF4KEsDaBFOTk5K/////0r/////SwB0cXliiWgFWBEAAAAAAAAAAADDsD8AAAAAAAAAQHF6"
+        "aAeGcXtScXx0cX1iWAQAAABib29scX5oAmgDSwCFcX9oCYdxgFJxgShLAUsChXGCaA1YAgAAAGIxcYOJiIdxhFJxhShLA2g7Tk5O"
+        "Sv////9K/////0sAdHGGYoloBVgCAAAAAQBxh2gHhnGIUnGJdHGKYlgBAAAAVXGLaAJoA0sAhXGMaAmHcY1ScY4oSwFLAoVxj2gN"
+        "WAIAAABVNnGQiYiHcZFScZIoSwNoEU5OTksYSwRLCHRxk2KJaAVYMAAAAGYAAABlAAAAbQAAAGEAAABsAAAAZQAAAG0AAABhAAAA"
+        "bAAAAGUAAAAAAAAAAAAAAHGUaAeGcZVScZZ0cZdiWAEAAABTcZhoAmgDSwCFcZloCYdxmlJxmyhLAUsBhXGcaA1YAgAAAFM3cZ2J"
+        "iIdxnlJxnyhLA2g7Tk5OSwdLAUsAdHGgYoloBVgHAAAAbmV1dHJhbHGhaAeGcaJScaN0caRiWAoAAABzdHJ1Y3R1cmVkcaVoAmgD"
+        "SwCFcaZoCYdxp1JxqChLAUsBhXGpaA1YAwAAAFYyMHGqiYiHcatScawoSwNoO05YAQAAAGFxrVgBAAAAYnGuhnGvfXGwKGitaB5L"
+        "AIZxsWiuaA1YAwAAAFYxNnGyiYiHcbNScbQoSwNoO2hsSwKFcbWGcbZOTksQSwhLAHRxt2JLBIZxuHVLFEsBSxB0cbliiWgFWBUA"
+        "AAAAAMOAPwEAAAAAAAAAAgAAAAAAAABxumgHhnG7UnG8dHG9YlgHAAAAb2JqZWN0c3G+aAJoA0sAhXG/aAmHccBSccEoSwFLAoVx"
+        "wmgNWAIAAABPOHHDiYiHccRSccUoSwNoO05OTkr/////Sv////9LP3RxxmKJXXHHKH1xyFgGAAAAZ2VuZGVycclYBAAAAG1hbGVx"
+        "ynNOZXRxy2JYBwAAAGRpY3RfMGRxzGgCaANLAIVxzWgJh3HOUnHPKEsBKWjFiV1x0H1x0VgGAAAAdHJhbnNscdJoAmgDSwCFcdNo"
+        "CYdx1FJx1ShLAUsCSwOGcdZoEIloBVgwAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA"
+        "cddoB4Zx2FJx2XRx2mJzYXRx22JYBwAAAHNjYWxhcnNx3F1x3ShjbnVtcHkuY29yZS5tdWx0aWFycmF5CnNjYWxhcgpx3mgQaAVY"
+        "CQAAAAAAAAAAAMOgP3HfaAeGceBSceGGceJSceNo3mgeaAVYBAAAAAAAAEBx5GgHhnHlUnHmhnHnUnHoaN5obGgFWBAAAADDvcO/"
+        "w7/Dv8O/w7/Dv8O/celoB4Zx6lJx64Zx7FJx7WjeaIVoBVgBAAAAAXHuaAeGce9ScfCGcfFScfJo3mgNWAIAAABVNnHziYiHcfRS"
+        "cfUoSwNoEU5OTksYSwRLCHRx9mJoBVgYAAAAZgAAAGUAAABtAAAAYQAAAGwAAABlAAAAcfdoB4Zx+FJx+YZx+lJx+2jeaA1YAgAA"
+        "AFMxcfyJiIdx/VJx/ihLA2g7Tk5OSwFLAUsAdHH/YmgFWAEAAABtcgABAABoB4ZyAQEAAFJyAgEAAIZyAwEAAFJyBAEAAGVYBgAA"
+        "AGR0eXBlc3IFAQAAXXIGAQAAKGgQaA1YAgAAAGk0cgcBAACJiIdyCAEAAFJyCQEAAChLA2gsTk5OSv////9K/////0sAdHIKAQAA"
+        "YmgNWAIAAABVNXILAQAAiYiHcgwBAABScg0BAAAoSwNoEU5OTksUSwRLCHRyDgEAAGJoDVgCAAAAVjRyDwEAAImIh3IQAQAAUnIR"
+        "AQAAKEsDaDtOWAEAAAB4chIBAACFchMBAAB9chQBAABqEgEAAGgeSwCGchUBAABzSwRLAUsQdHIWAQAAYmVYCgAAAGNvbnRhaW5l"
+        "cnNyFwEAAF1yGAEAAChjX19idWlsdGluX18Kc2V0CnIZAQAAXXIaAQAAKEsBSwJlhXIbAQAAUnIcAQAAY19fYnVpbHRpbl9fCmZy"
+        "b3plbnNldApyHQEAAF1yHgEAAEsDYYVyHwEAAFJyIAEAAGNjb2xsZWN0aW9ucwpPcmRlcmVkRGljdApyIQEAAClSciIBAABorUsB"
+        "c2gFWAMAAAByYXdyIwEAAGgHhnIkAQAAUnIlAQAAY19fYnVpbHRpbl9fCmJ5dGVhcnJheQpyJgEAAGgFWAIAAABiYXInAQAAaAeG"
+        "cigBAABScikBAACFcioBAABScisBAABjX19idWlsdGluX18KY29tcGxleApyLAEAAEc/8AAAAAAAAEdAAAAAAAAAAIZyLQEAAFJy"
+        "LgEAAEsBahIBAACGci8BAABldS4="
+    ),
+    4: (
+        "gASVtAcAAAAAAAB9lCiMAmY4lIwVbnVtcHkuY29yZS5tdWx0aWFycmF5lIwMX3JlY29uc3RydWN0lJOUjAVudW1weZSMB25kYXJy"
+        "YXmUk5RLAIWUQwFilIeUUpQoSwFLAksDhpRoBYwFZHR5cGWUk5SMAmY4lImIh5RSlChLA4wBPJROTk5K/////0r/////SwB0lGKJ"
+        "QzAAAAAAAAAAAJIkSZIkScI/kiRJkiRJ0j/btm3btm3bP5IkSZIkSeI/t23btm3b5j+UdJRijApmNF9mb3J0cmFulGgEaAdLAIWU"
+        "aAmHlFKUKEsBSwJLA4aUaA6MAmY0lImIh5RSlChLA2gSTk5OSv////9K/////0sAdJRiiEMYAAAAAAAAQEAAAIA/AACAQAAAAEAA"
+        "AKBAlHSUYowNZjJfYmlnX2VuZGlhbpRoBGgHSwCFlGgJh5RSlChLAUsDhZRoDowCZjKUiYiHlFKUKEsDjAE+lE5OTkr/////Sv//"
+        "//9LAHSUYolDBgAAPABAAJR0lGKMC2kxX3UyX2k0X3U4lF2UKGgEaAdLAIWUaAmHlFKUKEsBSwOFlGgOjAJpMZSJiIeUUpQoSwOM"
+        "AXyUTk5OSv////9K/////0sAdJRiiUMDAAEClHSUYmgEaAdLAIWUaAmHlFKUKEsBSwOFlGgOjAJ1MpSJiIeUUpQoSwNoEk5OTkr/"
+        "////Sv////9LAHSUYolDBgAAAQACAJR0lGJoBGgHSwCFlGgJh5RSlChLAUsDhZRoDowCaTSUiYiHlFKUKEsDaBJOTk5K/////0r/"
+        "////SwB0lGKJQwwAAAAAAQAAAAIAAACUdJRiaARoB0sAhZRoCYeUUpQoSwFLA4WUaA6MAnU4lImIh5RSlChLA2gSTk5OSv////9K"
+        "/////0sAdJRiiUMYAAAAAAAAAAABAAAAAAAAAAIAAAAAAAAAlHSUYmWMCGk4X2VtcHR5lGgEaAdLAIWUaAmHlFKUKEsBSwBLA4aU"
+        "aA6MAmk4lImIh5RSlChLA2gSTk5OSv////9K/////0sAdJRiiUMAlHSUYowDYzE2lGgEaAdLAIWUaAmHlFKUKEsBSwGFlGgOjANj"
+        "MTaUiYiHlFKUKEsDaBJOTk5K/////0r/////SwB0lGKJQxAAAAAAAADwPwAAAAAAAABAlHSUYowEYm9vbJRoBGgHSwCFlGgJh5RS"
+        "lChLAUsChZRoDowCYjGUiYiHlFKUKEsDaDZOTk5K/////0r/////SwB0lGKJQwIBAJR0lGKMAVWUaARoB0sAhZRoCYeUUpQoSwFL"
+        "AoWUaA6MAlU2lImIh5RSlChLA2gSTk5OSxhLBEsIdJRiiUMwZgAAAGUAAABtAAAAYQAAAGwAAABlAAAAbQAAAGEAAABsAAAAZQAA"
+        "AAAAAAAAAAAAlHSUYowBU5RoBGgHSwCFlGgJh5RSlChLAUsBhZRoDowCUzeUiYiHlFKUKEsDaDZOTk5LB0sBSwB0lGKJQwduZXV0"
+        "cmFslHSUYowKc3RydWN0dXJlZJRoBGgHSwCFlGgJh5RSlChLAUsBhZRoDowDVjIwlImIh5RSlChLA2g2TowBYZSMAWKUhpR9lCho"
+        "l2gdSwCGlGiYaA6MA1YxNpSJiIeUUpQoSwNoNmhfSwKFlIaUTk5LEEsISwB0lGJLBIaUdUsUSwFLEHSUYolDFAAAwD8BAAAAAAAA"
+        "AAIAAAAAAAAAlHSUYowHb2JqZWN0c5RoBGgHSwCFlGgJh5RSlChLAUsChZRoDowCTziUiYiHlFKUKEsDaDZOTk5K/////0r/////"
+        "Sz90lGKJXZQofZSMBmdlbmRlcpSMBG1hbGWUc05ldJRijAdkaWN0XzBklGgEaAdLAIWUaAmHlFKUKEsBKWitiV2UfZSMBnRyYW5z"
+        "bJRoBGgHSwCFlGgJh5RSlChLAUsCSwOGlGgRiUMwAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAA"
+        "AAAAlHSUYnNhdJRijAdzY2FsYXJzlF2UKGgCjAZzY2FsYXKUk5RoEUMIAAAAAAAA4D+UhpRSlGjFaB1DBAAAAECUhpRSlGjFaF9D"
+        "CP3/////////lIaUUpRoxWh1QwEBlIaUUpRoxWgOjAJVNpSJiIeUUpQoSwNoEk5OTksYSwRLCHSUYkMYZgAAAGUAAABtAAAAYQAA"
+        "AGwAAABlAAAAlIaUUpRoxWgOjAJTMZSJiIeUUpQoSwNoNk5OTksBSwFLAHSUYkMBbZSGlFKUZYwGZHR5cGVzlF2UKGgRaA6MAmk0"
+        "lImIh5RSlChLA2gpTk5OSv////9K/////0sAdJRiaA6MAlU1lImIh5RSlChLA2gSTk5OSxRLBEsIdJRiaA6MAlY0lImIh5RSlChL"
+        "A2g2TowBeJSFlH2UaO1oHUsAhpRzSwRLAUsQdJRiZYwKY29udGFpbmVyc5RdlCiPlChLAUsCkChLA5GUjAtjb2xsZWN0aW9uc5SM"
+        "C09yZGVyZWREaWN0lJOUKVKUaJdLAXNDA3Jhd5SMCGJ1aWx0aW5zlIwJYnl0ZWFycmF5lJOUQwJiYZSFlFKUaPuMB2NvbXBsZXiU"
+        "k5RHP/AAAAAAAABHQAAAAAAAAACGlFKUSwFo7YaUZXUu"
+    ),
+    5: (
+        "gAWViAcAAAAAAAB9lCiMAmY4lIwSbnVtcHkuY29yZS5udW1lcmljlIwLX2Zyb21idWZmZXKUk5QoljAAAAAAAAAAAAAAAAAAAACS"
+        "JEmSJEnCP5IkSZIkSdI/27Zt27Zt2z+SJEmSJEniP7dt27Zt2+Y/lIwFbnVtcHmUjAVkdHlwZZSTlIwCZjiUiYiHlFKUKEsDjAE8"
+        "lE5OTkr/////Sv////9LAHSUYksCSwOGlIwBQ5R0lFKUjApmNF9mb3J0cmFulGgEKJYYAAAAAAAAAAAAAAAAAEBAAACAPwAAgEAA"
+        "AABAAACgQJRoCIwCZjSUiYiHlFKUKEsDaAxOTk5K/////0r/////SwB0lGJLAksDhpSMAUaUdJRSlIwNZjJfYmlnX2VuZGlhbpRo"
+        "BCiWBgAAAAAAAAAAADwAQACUaAiMAmYylImIh5RSlChLA4wBPpROTk5K/////0r/////SwB0lGJLA4WUaA90lFKUjAtpMV91Ml9p"
+        "NF91OJRdlChoBCiWAwAAAAAAAAAAAQKUaAiMAmkxlImIh5RSlChLA4wBfJROTk5K/////0r/////SwB0lGJLA4WUaA90lFKUaAQo"
+        "lgYAAAAAAAAAAAABAAIAlGgIjAJ1MpSJiIeUUpQoSwNoDE5OTkr/////Sv////9LAHSUYksDhZRoD3SUUpRoBCiWDAAAAAAAAAAA"
+        "AAAAAQAAAAIAAACUaAiMAmk0lImIh5RSlChLA2gMTk5OSv////9K/////0sAdJRiSwOFlGgPdJRSlGgEKJYYAAAAAAAAAAAAAAAA"
+        "AAAAAQAAAAAAAAACAAAAAAAAAJRoCIwCdTiUiYiHlFKUKEsDaAxOTk5K/////0r/////SwB0lGJLA4WUaA90lFKUZYwIaThfZW1w"
+        "dHmUaAQolgAAAAAAAAAAlGgIjAJpOJSJiIeUUpQoSwNoDE5OTkr/////Sv////9LAHSUYksASwOGlGgPdJRSlIwDYzE2lGgEKJYQ"
+        "AAAAAAAAAAAAAAAAAPA/AAAAAAAAAECUaAiMA2MxNpSJiIeUUpQoSwNoDE5OTkr/////Sv////9LAHSUYksBhZRoD3SUUpSMBGJv"
+        "b2yUaAQolgIAAAAAAAAAAQCUaAiMAmIxlImIh5RSlChLA2gsTk5OSv////9K/////0sAdJRiSwKFlGgPdJRSlIwBVZRoBCiWMAAA"
+        "AAAAAABmAAAAZQAAAG0AAABhAAAAbAAAAGUAAABtAAAAYQAAAGwAAABlAAAAAAAAAAAAAACUaAiMAlU2lImIh5RSlChLA2gMTk5O"
+        "SxhLBEsIdJRiSwKFlGgPdJRSlIwBU5RoBCiWBwAAAAAAAABuZXV0cmFslGgIjAJTN5SJiIeUUpQoSwNoLE5OTksHSwFLAHSUYksB"
+        "hZRoD3SUUpSMCnN0cnVjdHVyZWSUaAQolhQAAAAAAAAAAADAPwEAAAAAAAAAAgAAAAAAAACUaAiMA1YyMJSJiIeUUpQoSwNoLE6M"
+        "AWGUjAFilIaUfZQoaHtoFksAhpRofGgIjANWMTaUiYiHlFKUKEsDaCxoTUsChZSGlE5OSxBLCEsAdJRiSwSGlHVLFEsBSxB0lGJL"
+        "AYWUaA90lFKUjAdvYmplY3RzlIwVbnVtcHkuY29yZS5tdWx0aWFycmF5lIwMX3JlY29uc3RydWN0lJOUaAaMB25kYXJyYXmUk5RL"
+        "AIWUQwFilIeUUpQoSwFLAoWUaAiMAk84lImIh5RSlChLA2gsTk5OSv////9K/////0s/dJRiiV2UKH2UjAZnZW5kZXKUjARtYWxl"
+        "lHNOZXSUYowHZGljdF8wZJRojmiQSwCFlGiSh5RSlChLASlomIldlH2UjAZ0cmFuc2yUaAQoljAAAAAAAAAAAAAAAAAAAAAAAAAA"
+        "AAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAAlGgLSwJLA4aUaA90lFKUc2F0lGKMB3NjYWxhcnOUXZQoaIyMBnNj"
+        "YWxhcpSTlGgLQwgAAAAAAADgP5SGlFKUaK5oFkMEAAAAQJSGlFKUaK5oTUMI/f////////+UhpRSlGiuaF9DAQGUhpRSlGiuaAiM"
+        "AlU2lImIh5RSlChLA2gMTk5OSxhLBEsIdJRiQxhmAAAAZQAAAG0AAABhAAAAbAAAAGUAAACUhpRSlGiuaAiMAlMxlImIh5RSlChL"
+        "A2gsTk5OSwFLAUsAdJRiQwFtlIaUUpRljAZkdHlwZXOUXZQoaAtoCIwCaTSUiYiHlFKUKEsDaCFOTk5K/////0r/////SwB0lGJo"
+        "CIwCVTWUiYiHlFKUKEsDaAxOTk5LFEsESwh0lGJoCIwCVjSUiYiHlFKUKEsDaCxOjAF4lIWUfZRo1mgWSwCGlHNLBEsBSxB0lGJl"
+        "jApjb250YWluZXJzlF2UKI+UKEsBSwKQKEsDkZSMC2NvbGxlY3Rpb25zlIwLT3JkZXJlZERpY3SUk5QpUpRoe0sBc0MDcmF3lJYC"
+        "AAAAAAAAAGJhlIwIYnVpbHRpbnOUjAdjb21wbGV4lJOURz/wAAAAAAAAR0AAAAAAAAAAhpRSlEsBaNaGlGV1Lg=="
+    ),
+}
+
+
+def numpy1_pickle(protocol: int) -> bytes:
+    return base64.b64decode("".join(_PICKLES[protocol]))
