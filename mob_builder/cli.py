@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from mob_builder.conventions import DEFAULT_PADDING, DEFAULT_UNIT
+from mob_builder.conventions import DEFAULT_PADDING, DEFAULT_UNIT, MAX_SEQUENCE_SECONDS
 from mob_builder.errors import MobError
 
 app = typer.Typer(
@@ -25,6 +25,10 @@ app = typer.Typer(
 class BodyModelName(str, Enum):
     mannequin = "mannequin"
     smplx = "smplx"
+
+
+MAX_SECONDS_HELP = ("Longest sequence ingested, in seconds at its source rate; a longer one fails before it is "
+                    "posed (rerun with a larger value and --retry-failed to take it). 0 = no limit.")
 
 
 def _fail(exc: Exception, code: int = 2) -> typer.Exit:
@@ -50,6 +54,7 @@ def ingest(
     limit: Annotated[int | None, typer.Option(help="Only the first N source files (smoke runs).")] = None,
     source_up: Annotated[str | None, typer.Option(help="Generic adapters (smplx_dict): up axis of the files, z or y.")] = None,
     source_fps: Annotated[float | None, typer.Option(help="Generic adapters (smplx_dict): frame rate of files that store none.")] = None,
+    max_seconds: Annotated[float, typer.Option(help=MAX_SECONDS_HELP)] = MAX_SEQUENCE_SECONDS,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Ingest one corpus folder into a store. Resumable: rerunning skips sources already stored.
@@ -75,6 +80,7 @@ def ingest(
             body=BodySpec(body_model.value, str(model_dir) if model_dir else None),
             shard_size=shard_size, retry_failed=retry_failed, test_fraction=test_fraction,
             mirror=do_mirror, limit=limit, progress=progress, corpus_options=options,
+            max_seconds=max_seconds if max_seconds > 0 else None,
         )
     except MobError as exc:
         raise _fail(exc) from None
@@ -102,6 +108,7 @@ def build(
     model_dir: Annotated[Path | None, typer.Option(help="SMPL/SMPL-H/SMPL-X model folder (for smplx).", envvar="SMPL_MODEL_DIR")] = None,
     shard_size: Annotated[int, typer.Option(help="At most this many source files per shard.")] = 32,
     retry_failed: Annotated[bool, typer.Option(help="Retry sources that failed in an earlier run.")] = False,
+    max_seconds: Annotated[float, typer.Option(help=MAX_SECONDS_HELP)] = MAX_SEQUENCE_SECONDS,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Build every corpus of a manifest found under --data-root into one store (resumable).
@@ -123,7 +130,7 @@ def build(
             body = BodySpec(load_build_manifest(manifest).body_model, str(model_dir))
         summary = run_build(manifest, data_root, out, only=only.split(",") if only else None, workers=workers,
                             scheduler=scheduler, body=body, shard_size=shard_size, retry_failed=retry_failed,
-                            progress=progress)
+                            progress=progress, max_seconds=max_seconds if max_seconds > 0 else None)
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(format_build_table(summary))

@@ -28,6 +28,10 @@ CONTROLLER_STRIDE: int = 3  # TARGET_FPS / CONTROLLER_FPS
 
 DEFAULT_UNIT: float = 0.04  # metres per voxel for sequence volumes (paper: u)
 DEFAULT_PADDING: float = 0.08  # metres of free-space margin around the body's bounding box
+#: Longest source sequence ingested by default (``--max-seconds``), seconds at its source rate:
+#: posing is the expensive part (a million frames: over 15 minutes), so a longer file is refused
+#: before it starts.
+MAX_SEQUENCE_SECONDS: float = 3600.0
 
 #: SMPL's 22 body joints, in SMPL order. Index 0 is the pelvis (root).
 BODY_JOINT_NAMES: tuple[str, ...] = (

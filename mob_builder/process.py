@@ -6,6 +6,7 @@ the store writes what they return.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,7 @@ from mob_builder.conventions import (
     DEFAULT_PADDING,
     DEFAULT_UNIT,
     FOOT_JOINTS,
+    MAX_SEQUENCE_SECONDS,
     TARGET_FPS,
 )
 from mob_builder.errors import SourceError
@@ -27,6 +29,9 @@ from mob_builder.voxelize import MotionVoxelizer
 #: Posed vertices up to this many bytes are kept between the bounds pass and the voxel pass;
 #: longer sequences are posed twice instead (posing is cheap next to holding gigabytes).
 KEEP_POSED_BYTES = 512 * 1024 * 1024
+#: ``progress(stage, frames_done, frames_total)``, called after each chunk of frames; stage is
+#: "posing" (the bounds pass) or "voxelizing" (the occupancy pass).
+Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True)
@@ -70,9 +75,23 @@ def foot_rest_heights(body: BodyModel, seq: MotionSequence) -> np.ndarray:
     return (rest.joints[0, list(FOOT_JOINTS), 2] - rest.vertices[0, :, 2].min()).astype(np.float32)
 
 
+def check_length(seq: MotionSequence, max_seconds: float | None) -> None:
+    """SourceError naming the source, its length and the limit when ``seq`` lasts over
+    ``max_seconds`` (at its own frame rate); None: no limit."""
+    if max_seconds is not None and seq.duration > max_seconds:
+        raise SourceError(seq.source, f"sequence is {seq.duration:,.1f} s long ({seq.num_frames:,} frames at "
+                                      f"{seq.fps:g} fps), over the limit of {max_seconds:g} s (--max-seconds)")
+
+
 def process_sequence(seq: MotionSequence, body: BodyModel, spec: VoxelSpec = VoxelSpec(),
-                     chunk: int = DEFAULT_CHUNK) -> SequenceRecord:
-    """Resample ``seq`` to ``spec.fps``, pose it with ``body`` and voxelize its occupancy."""
+                     chunk: int = DEFAULT_CHUNK, *, max_seconds: float | None = MAX_SEQUENCE_SECONDS,
+                     progress: Progress | None = None) -> SequenceRecord:
+    """Resample ``seq`` to ``spec.fps``, pose it with ``body`` and voxelize its occupancy.
+
+    ``max_seconds``: refuse (SourceError) a sequence longer than this before any work
+    (:func:`check_length`). ``progress``: see :data:`Progress`; frames are counted at ``spec.fps``.
+    """
+    check_length(seq, max_seconds)
     seq = resample(seq, spec.fps)
     faces = body.faces(seq)
     lower = np.full(3, np.inf)
@@ -92,14 +111,20 @@ def process_sequence(seq: MotionSequence, body: BodyModel, spec: VoxelSpec = Vox
         if kept is not None:
             kept_bytes += posed.vertices.nbytes
             kept = kept + [posed.vertices] if kept_bytes <= KEEP_POSED_BYTES else None
+        if progress is not None:
+            progress("posing", start + posed.joints.shape[0], seq.num_frames)
     floor_shift = -float(lower[2])
     shift = np.array([0.0, 0.0, floor_shift])
     grid = VoxelGrid.around(lower + shift, upper + shift, spec.unit, spec.padding,
                             max_voxels=spec.max_voxels, what=seq.source)
     vox = MotionVoxelizer(grid, faces)
     batches = kept if kept is not None else (p.vertices for _, p in pose_chunks(body, seq, chunk))
+    done = 0
     for vertices in batches:
         vox.add(vertices + shift.astype(np.float32))
+        done += vertices.shape[0]
+        if progress is not None:
+            progress("voxelizing", done, seq.num_frames)
     human = vox.result()
     motion = seq.replace(trans=seq.trans + shift.astype(np.float32))
     joints += shift.astype(np.float32)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mob_builder.conventions import MAX_SEQUENCE_SECONDS
 from mob_builder.errors import MobError
 from mob_builder.manifest import corpus_manifests, load_build_manifest
 from mob_builder.process import VoxelSpec
@@ -43,8 +44,9 @@ class BuildSummary:
 def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | None = None, *,
           only: list[str] | None = None, workers: int = 2, scheduler: str | None = None,
           body: BodySpec | None = None, shard_size: int = 32, retry_failed: bool = False,
-          progress: bool = True) -> BuildSummary:
-    """Ingest every corpus of the manifest found under ``data_root``; missing ones are reported."""
+          progress: bool = True, max_seconds: float | None = MAX_SEQUENCE_SECONDS) -> BuildSummary:
+    """Ingest every corpus of the manifest found under ``data_root``; missing ones are reported.
+    ``max_seconds``: longest sequence ingested (see :func:`pipeline.ingest.ingest`)."""
     manifest_path = Path(manifest_path)
     manifest = load_build_manifest(manifest_path)
     corpora = corpus_manifests(manifest_path.parent / "corpora")
@@ -72,7 +74,8 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
         try:
             result: IngestSummary = ingest(folder, out, info.adapter, workers=workers, scheduler=scheduler, spec=spec,
                                            body=body, shard_size=shard_size, retry_failed=retry_failed,
-                                           test_fraction=manifest.test_fraction, mirror=info.mirror, progress=progress)
+                                           test_fraction=manifest.test_fraction, mirror=info.mirror, progress=progress,
+                                           max_seconds=max_seconds)
         except MobError as exc:
             row.status, row.message = "error", str(exc)
             continue

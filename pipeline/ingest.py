@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -12,6 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mob_builder.conventions import MAX_SEQUENCE_SECONDS
 from mob_builder.corpora import SourceRef, get_corpus, list_corpora
 from mob_builder.errors import MobError
 from mob_builder.process import VoxelSpec
@@ -48,6 +50,29 @@ def _progress(total: int, desc: str, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="file", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+
+
+class _FrameBar:
+    """A bar of the frames posed within the current sequence, for in-process runs (``workers=0``):
+    a long file would otherwise show 0 of 1 files for minutes."""
+
+    def __init__(self) -> None:
+        self.bar, self.stage = None, None
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, unit="frame", leave=False, file=sys.stderr, dynamic_ncols=True)
+        if stage != self.stage or total != self.bar.total or done < self.bar.n:
+            self.bar.reset(total=total)
+            self.bar.set_description(f"  {stage}", refresh=False)
+            self.stage = stage
+        self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def hash_sources(adapter, paths: list[Path], progress: bool) -> list[tuple[Path, str, int]]:
@@ -113,12 +138,15 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
            workers: int = 2, scheduler: str | None = None, spec: VoxelSpec = VoxelSpec(),
            body: BodySpec = BodySpec(), shard_size: int = 32, retry_failed: bool = False,
            test_fraction: float = DEFAULT_TEST_FRACTION, mirror: bool = False,
-           limit: int | None = None, progress: bool = True, corpus_options: dict | None = None) -> IngestSummary:
+           limit: int | None = None, progress: bool = True, corpus_options: dict | None = None,
+           max_seconds: float | None = MAX_SEQUENCE_SECONDS) -> IngestSummary:
     """Ingest every source file of one corpus folder into the store ``out``; resumable.
 
     Sources already committed (same corpus and content hash) are skipped, as are sources
     that failed before (unless ``retry_failed``). ``corpus_options`` go to the adapter (only
-    generic adapters take any, e.g. ``smplx_dict``'s up axis). Returns what this run did.
+    generic adapters take any, e.g. ``smplx_dict``'s up axis). A sequence longer than
+    ``max_seconds`` at its source rate fails before it is posed (None: no limit). Returns what this
+    run did.
     """
     started = time.time()
     source_dir = Path(source_dir).expanduser().resolve()
@@ -155,11 +183,12 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
     tasks = [ShardTask(store=out, shard=shard_name(b, run_id), corpus=corpus, corpus_root=str(source_dir),
                        sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())), spec=spec,
                        body=body, test_fraction=test_fraction, mirror=mirror,
-                       torch_threads=1 if (workers or scheduler) else None)
+                       torch_threads=1 if (workers or scheduler) else None, max_seconds=max_seconds)
              for b in batches]
     bar = _progress(len(refs), f"ingest {corpus}", progress and bool(tasks))
+    frames = _FrameBar() if progress and tasks and not workers and scheduler is None else None
     with executor(workers if tasks else 0, scheduler if tasks else None) as run:
-        for task, result in run(build_shard, tasks):
+        for task, result in run(functools.partial(build_shard, progress=frames), tasks):
             if isinstance(result, BaseException):  # the worker died (memory?) or a bug escaped
                 result = ShardResult(shard=task.shard, failed=[
                     {"corpus": r.corpus, "source_id": r.source_id, "path": r.path, "sha256": r.sha256,
@@ -177,6 +206,8 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
             if result.failed:
                 bar.set_postfix(failed=len(summary.failed))
     bar.close()
+    if frames is not None:
+        frames.close()
     summary.seconds = time.time() - started
     if summary.new_work:
         record_run(root, {"finished": now(), "corpus": corpus, "source_dir": str(source_dir),

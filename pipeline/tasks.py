@@ -14,9 +14,10 @@ from pathlib import Path
 import torch
 
 from mob_builder.body import BodyModel, load_body_model
+from mob_builder.conventions import MAX_SEQUENCE_SECONDS
 from mob_builder.corpora import SourceRef, get_corpus
 from mob_builder.errors import MobError, SkippedSource
-from mob_builder.process import SequenceRecord, VoxelSpec, process_sequence
+from mob_builder.process import Progress, SequenceRecord, VoxelSpec, process_sequence
 from mob_builder.splits import DEFAULT_TEST_FRACTION, sequence_id, split_of
 from mob_builder.store.writer import write_shard
 
@@ -42,6 +43,7 @@ class ShardTask:
     test_fraction: float = DEFAULT_TEST_FRACTION
     mirror: bool = False
     torch_threads: int | None = 1
+    max_seconds: float | None = MAX_SEQUENCE_SECONDS  # longer sequences fail before posing (None: no limit)
 
 
 @dataclass
@@ -68,13 +70,14 @@ def _report(ref: SourceRef, reason: str) -> dict:
     return {"corpus": ref.corpus, "source_id": ref.source_id, "path": ref.path, "sha256": ref.sha256, "reason": reason}
 
 
-def source_records(ref: SourceRef, corpus_root: Path, task: ShardTask) -> list[SequenceRecord]:
+def source_records(ref: SourceRef, corpus_root: Path, task: ShardTask,
+                   progress: Progress | None = None) -> list[SequenceRecord]:
     """All records (and mirrored copies when ``task.mirror``) of one source file."""
     adapter = get_corpus(task.corpus, dict(task.corpus_options))
     body = body_for(task.body)
     records = []
     for seq in adapter.read(Path(ref.path), corpus_root):
-        record = process_sequence(seq, body, task.spec)
+        record = process_sequence(seq, body, task.spec, max_seconds=task.max_seconds, progress=progress)
         capture = str(seq.meta.get("capture", seq.source))
         record.info.update(
             sequence_id=sequence_id(seq.corpus, seq.source, seq.person),
@@ -90,8 +93,11 @@ def source_records(ref: SourceRef, corpus_root: Path, task: ShardTask) -> list[S
     return records
 
 
-def build_shard(task: ShardTask) -> ShardResult:
-    """Process every source of ``task`` and write the shard; never raises for a bad source."""
+def build_shard(task: ShardTask, progress: Progress | None = None) -> ShardResult:
+    """Process every source of ``task`` and write the shard; never raises for a bad source.
+
+    ``progress``: frames posed within each sequence (in-process runs only: it is not sent to workers).
+    """
     if task.torch_threads:
         torch.set_num_threads(task.torch_threads)
     result = ShardResult(shard=task.shard)
@@ -99,7 +105,7 @@ def build_shard(task: ShardTask) -> ShardResult:
     root = Path(task.corpus_root)
     for ref in task.sources:
         try:
-            produced = source_records(ref, root, task)
+            produced = source_records(ref, root, task, progress)
         except SkippedSource as exc:
             result.skipped.append(_report(ref, exc.reason))
             continue
