@@ -27,14 +27,13 @@ import pytest
 from corpus_fixtures import fixture_modules
 from numpy1_pickles import numpy1_pickle, sample_objects
 
-from mob_builder.corpora import get_corpus
-from mob_builder.corpora import readers
+from mob_builder.corpora import get_corpus, readers
 from mob_builder.corpora.readers import load_joblib, load_pickle
 from mob_builder.errors import SourceError
 from pipeline.ingest import ingest
 
 MODULES = fixture_modules()
-REPO = Path(__file__).resolve().parents[1]
+CODE = Path(readers.__file__).resolve().parents[2]  # the checkout whose mob_builder is under test
 
 # --- payloads -----------------------------------------------------------------------------------
 
@@ -106,7 +105,7 @@ def _first_source(suffix: str):
 def _first_frame(pattern: str):
     def target(corpus: str, root: Path, payload: bytes) -> Path:
         folder = write_fixture(corpus, root)[-1]  # a folder of per-frame pickles
-        sorted(folder.glob(pattern))[0].write_bytes(payload)
+        min(folder.glob(pattern)).write_bytes(payload)
         return folder
     return target
 
@@ -297,8 +296,8 @@ def test_an_object_array_shorter_than_its_shape_is_refused_not_a_crash(tmp_path)
     code = ("import sys; from mob_builder.corpora.readers import load_pickle\n"
             "from mob_builder.errors import SourceError\n"
             f"try:\n    load_pickle({str(path)!r})\nexcept SourceError as exc:\n    print('refused:', exc)\n")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                          env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120,
+                          env={"PYTHONPATH": str(CODE), "PATH": "/usr/bin:/bin"})
     assert done.returncode == 0, f"exit {done.returncode}: {done.stderr[-500:]}"
     assert "refused:" in done.stdout and "100000 items" in done.stdout, done.stdout
 
@@ -330,7 +329,7 @@ def test_numpy_reconstructors_called_otherwise_than_numpy_does_are_refused(tmp_p
                                            (1, (2,), np.dtype(object), False, b"\x41" * 16)),
         "scalar of the wrong size": _Reduce(scalar, (np.dtype("f8"), b"\x00")),
     }
-    for name, value in cases.items():
+    for value in cases.values():
         path = tmp_path / "case.pkl"
         path.write_bytes(pickle.dumps({"x": value}, protocol=2))
         with pytest.raises(SourceError, match="cannot read file"):

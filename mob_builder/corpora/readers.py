@@ -102,7 +102,7 @@ _NDARRAY = _Ndarray()
 
 def _shape(value: object, what: str) -> tuple[int, ...]:
     if not isinstance(value, tuple) or len(value) > _MAX_NDIM:
-        raise pickle.UnpicklingError(f"{what}: shape must be a tuple of at most {_MAX_NDIM} sizes, got {value!r}")
+        raise pickle.UnpicklingError(f"{what}: shape must be a tuple of at most {_MAX_NDIM} sizes, got {value!r:.80}")
     out = []
     for n in value:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
@@ -228,7 +228,8 @@ class SafeUnpickler(pickle._Unpickler):  # the pure-Python unpickler: its BUILD 
             formats, offsets = [], []
             for name in names:
                 field = fields[name]
-                if not isinstance(field, tuple) or len(field) not in (2, 3) or (len(field) == 3 and field[2] is not None):
+                if not isinstance(field, tuple) or len(field) not in (2, 3) \
+                        or (len(field) == 3 and field[2] is not None):
                     raise pickle.UnpicklingError(f"dtype field {name!r} must be (dtype, offset)")
                 dtype, offset = _plain_dtype(field[0], f"dtype field {name!r}"), field[1]
                 if isinstance(offset, bool) or not isinstance(offset, int) or offset < 0 \
@@ -365,6 +366,8 @@ def _read_member(stream, size: int, name: str, path: Path, allow_objects: bool) 
         if not allow_objects:
             raise SourceError(path, f"array {name!r} holds Python objects, which this format does not use")
         value = SafeUnpickler(stream).load()  # numpy stores an object array as a pickle after the header
+        while stream.read(1 << 20):  # to the end (at most ``size``), so that a zip member checks its CRC
+            pass
         return value if isinstance(value, np.ndarray) else np.asarray(value)
     data = size - stream.tell()
     count = math.prod(shape)
