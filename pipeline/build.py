@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mob_builder.conventions import MAX_SEQUENCE_SECONDS
 from mob_builder.errors import MobError, StoreBusyError, StoreWriteError
 from mob_builder.manifest import corpus_manifests, load_build_manifest
 from mob_builder.process import VoxelSpec
@@ -44,8 +45,10 @@ class BuildSummary:
 def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | None = None, *,
           only: list[str] | None = None, workers: int = 2, scheduler: str | None = None,
           body: BodySpec | None = None, shard_size: int = 32, retry_failed: bool = False,
-          progress: bool = True, lock_timeout: float = DEFAULT_LOCK_TIMEOUT) -> BuildSummary:
+          progress: bool = True, lock_timeout: float = DEFAULT_LOCK_TIMEOUT,
+          max_seconds: float | None = MAX_SEQUENCE_SECONDS) -> BuildSummary:
     """Ingest every corpus of the manifest found under ``data_root``; missing ones are reported.
+    ``max_seconds``: longest sequence ingested (see :func:`pipeline.ingest.ingest`).
 
     Holds the store's writer lock for the whole build (``lock_timeout``: see ``ingest``); a
     store that cannot be written stops the build (``StoreWriteError``) instead of failing
@@ -80,7 +83,7 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
                 result: IngestSummary = ingest(folder, out, info.adapter, workers=workers, scheduler=scheduler,
                                                spec=spec, body=body, shard_size=shard_size, retry_failed=retry_failed,
                                                test_fraction=manifest.test_fraction, mirror=info.mirror,
-                                               progress=progress)
+                                               progress=progress, max_seconds=max_seconds)
             except (StoreBusyError, StoreWriteError):
                 raise  # the store, not this corpus, is at fault
             except MobError as exc:
