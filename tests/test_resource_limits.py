@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from corpus_fixtures import fixture_modules
-from factories import amass_npz
+from tests.corpus_fixtures import fixtures as fixture_modules
+from tests.factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.cli import app

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from corpus_fixtures import fixture_modules
-from numpy1_pickles import numpy1_pickle, sample_objects
+from tests.corpus_fixtures import fixtures as fixture_modules
+from tests.numpy1_pickles import numpy1_pickle, sample_objects
 
 from mob_builder.corpora import get_corpus, readers
 from mob_builder.corpora.readers import load_joblib, load_pickle
@@ -163,7 +163,7 @@ def test_every_adapter_read_path_refuses_each_payload(target, kind, tmp_path):
     corpus, plant = TARGETS[target]
     root, marker = tmp_path / corpus, tmp_path / "marker"
     source = plant(corpus, root, payload_pickle(kind, marker))
-    adapter = get_corpus(corpus, getattr(MODULES[corpus], "OPTIONS", None))
+    adapter = get_corpus(corpus, MODULES[corpus].options)
     with pytest.raises(SourceError) as info:
         adapter.read(source, root)
     assert not marker.exists(), f"{target}: the payload ran"
@@ -265,7 +265,7 @@ def test_the_real_trumans_pickle_loads_as_the_plain_unpickler_reads_it(shared):
 
 
 def test_joblib_reads_the_same_values(tmp_path):
-    from corpus_fixtures.flag3d import joblib_dump
+    from tests.corpus_fixtures.flag3d import joblib_dump
 
     value = {"poses": np.arange(12, dtype=np.float32).reshape(4, 3), "shapes": np.zeros((1, 10)), "n": 3}
     for protocol in (2, 4):
