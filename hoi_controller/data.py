@@ -345,7 +345,7 @@ class ShardReader:
         volumes = {c: values[f"{SEQUENCE_GROUP}/{c}"] for c in VOLUME_COLUMNS}
         bits = values[bits_name]
         for name in FINITE_ARRAYS:
-            _check_finite(where, f"{WINDOWS_GROUP}/{name}", windows[name])
+            _check_finite(where, f"{ref.group}/{name}", windows[name])
         for name in ("occ_origin", "occ_unit"):
             _check_finite(where, f"{SEQUENCE_GROUP}/{name}", volumes[name])
         rows = volumes["occ_offset"].shape[0]
@@ -785,18 +785,19 @@ def load_stats(stores, storage_options: dict | None = None) -> dict[str, torch.T
         store = MobStore(path, storage_options)
         summary = store.attrs.get(ROOT_STATS_ATTR)
         try:
-            name = stats_group(store.attrs)
+            group_name = stats_group(store.attrs)
         except StoreError as exc:
             raise StoreError(f"{path}: {exc}") from None
-        if summary is None or name not in store.root:
-            raise StoreError(f"{path}: no normalisation statistics ({name}/ group); run mob-builder windows {path}")
+        if summary is None or group_name not in store.root:
+            raise StoreError(f"{path}: no normalisation statistics ({group_name}/ group); run mob-builder windows "
+                             f"{path}")
         if summary.get("feature_layout_version") != FEATURE_LAYOUT_VERSION:
             raise StoreError(f"{path}: statistics of feature layout version {summary.get('feature_layout_version')}; "
                              f"this loader reads {FEATURE_LAYOUT_VERSION} (run mob-builder windows --force {path})")
-        group = store.root[name]
+        group = store.root[group_name]
         values = {f"{k}_{s}": np.asarray(group[f"{k}_{s}"][...], np.float64) for k in FEATURE_WIDTHS for s in ("mean", "std")}
         for name, value in values.items():  # NaN statistics would make every normalised input NaN
-            _check_finite(path, f"{STATS_GROUP}/{name}", value)
+            _check_finite(path, f"{group_name}/{name}", value)
         parts.append((int(summary["train_windows"]), values))
     out = parts[0][1] if len(parts) == 1 else _pooled_stats(parts)
     return {k: torch.as_tensor(v, dtype=torch.float32) for k, v in out.items()}
