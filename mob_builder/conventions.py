@@ -22,9 +22,14 @@ Axis letters used in shape docstrings
 
 from __future__ import annotations
 
+#: The one stored frame rate (frames/s): every stored sequence is resampled to it. A constant,
+#: not a setting: the controller's stride, the store's conventions and ``validate`` derive from it.
 TARGET_FPS: float = 30.0
 CONTROLLER_FPS: float = 10.0
-CONTROLLER_STRIDE: int = 3  # TARGET_FPS / CONTROLLER_FPS
+#: Stored frames per controller step (3).
+CONTROLLER_STRIDE: int = round(TARGET_FPS / CONTROLLER_FPS)
+if CONTROLLER_STRIDE * CONTROLLER_FPS != TARGET_FPS:  # the controller steps on stored frames only
+    raise ValueError(f"TARGET_FPS ({TARGET_FPS}) must be an integer multiple of CONTROLLER_FPS ({CONTROLLER_FPS})")
 
 DEFAULT_UNIT: float = 0.04  # metres per voxel for sequence volumes (paper: u)
 DEFAULT_PADDING: float = 0.08  # metres of free-space margin around the body's bounding box
@@ -32,6 +37,8 @@ DEFAULT_PADDING: float = 0.08  # metres of free-space margin around the body's b
 #: posing is the expensive part (a million frames: over 15 minutes), so a longer file is refused
 #: before it starts.
 MAX_SEQUENCE_SECONDS: float = 3600.0
+#: At most this many source files per shard (``--shard-size``).
+DEFAULT_SHARD_SIZE: int = 32
 
 #: SMPL's 22 body joints, in SMPL order. Index 0 is the pelvis (root).
 BODY_JOINT_NAMES: tuple[str, ...] = (
@@ -47,11 +54,8 @@ BODY_PARENTS: tuple[int, ...] = (
     -1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19,
 )
 
-#: Fingers of one hand, in SMPL-H / SMPL-X / MANO order (15 joints).
-HAND_JOINT_NAMES: tuple[str, ...] = (
-    "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2",
-    "pinky3", "ring1", "ring2", "ring3", "thumb1", "thumb2", "thumb3",
-)
+#: Finger joints of one hand in SMPL-H / SMPL-X / MANO order (index, middle, pinky, ring,
+#: thumb; three each).
 NUM_HAND_JOINTS: int = 15
 
 #: Stored pose layout: root + 21 body joints + 15 left-hand + 15 right-hand joints.

@@ -36,22 +36,26 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass(frozen=True)
 class VoxelSpec:
-    """How sequence volumes are made. ``unit`` and ``padding`` in metres."""
+    """How sequence volumes are made. ``unit`` and ``padding`` in metres.
+
+    The frame rate is not a setting: every sequence is stored at
+    :data:`~mob_builder.conventions.TARGET_FPS`, which :meth:`to_dict` records as ``fps``.
+    """
 
     unit: float = DEFAULT_UNIT
     padding: float = DEFAULT_PADDING
-    fps: float = TARGET_FPS
     max_voxels: int = MAX_VOXELS
 
     def to_dict(self) -> dict:
-        return {"unit": self.unit, "padding": self.padding, "fps": self.fps, "max_voxels": self.max_voxels}
+        """The store's ``voxel_spec`` attribute (``fps`` included, as every store has it)."""
+        return {"unit": self.unit, "padding": self.padding, "fps": TARGET_FPS, "max_voxels": self.max_voxels}
 
 
 @dataclass
 class SequenceRecord:
     """A MOB sample: motion at 30 FPS on the floor, its joints, and its scene volume.
 
-    motion: the sequence at ``spec.fps``, z up, translated so the lowest vertex of all frames
+    motion: the sequence at ``TARGET_FPS``, z up, translated so the lowest vertex of all frames
         is at z = 0.
     joints: ``[T, 22, 3]`` float32 metres, world, the posed body's SMPL joints.
     grid: where ``scene`` sits.
@@ -86,13 +90,13 @@ def check_length(seq: MotionSequence, max_seconds: float | None) -> None:
 def process_sequence(seq: MotionSequence, body: BodyModel, spec: VoxelSpec = VoxelSpec(),
                      chunk: int = DEFAULT_CHUNK, *, max_seconds: float | None = MAX_SEQUENCE_SECONDS,
                      progress: Progress | None = None) -> SequenceRecord:
-    """Resample ``seq`` to ``spec.fps``, pose it with ``body`` and voxelize its occupancy.
+    """Resample ``seq`` to ``TARGET_FPS``, pose it with ``body`` and voxelize its occupancy.
 
     ``max_seconds``: refuse (SourceError) a sequence longer than this before any work
-    (:func:`check_length`). ``progress``: see :data:`Progress`; frames are counted at ``spec.fps``.
+    (:func:`check_length`). ``progress``: see :data:`Progress`; frames are counted at ``TARGET_FPS``.
     """
     check_length(seq, max_seconds)
-    seq = resample(seq, spec.fps)
+    seq = resample(seq, TARGET_FPS)
     faces = body.faces(seq)
     lower = np.full(3, np.inf)
     upper = np.full(3, -np.inf)

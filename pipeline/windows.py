@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import zarr
 
-from mob_builder.errors import MobError, StoreError
+from mob_builder.errors import StoreError
 from mob_builder.features import FEATURE_LAYOUT_VERSION
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
@@ -119,5 +119,3 @@ def _build_windows(store: str, workers: int, scheduler: str | None, soft_contact
         raise StoreError(f"{store}: windows failed for shard(s) {names}: {summary.failed[0]['reason']}{kept}")
     return summary
 
-
-__all__ = ["MobError", "WindowsSummary", "build_windows"]

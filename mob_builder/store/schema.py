@@ -30,6 +30,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mob_builder.conventions import TARGET_FPS
+
 SCHEMA_VERSION = 1
 SHARDS_GROUP = "shards"
 SEQUENCE_GROUP = "sequence"
@@ -90,7 +92,7 @@ SEQUENCE_COLUMNS: tuple[Column, ...] = (
     Column("body_model", "str", (), ("sequence",), "", "body model that posed the sequence"),
     Column("family", "str", (), ("sequence",), "", "body-model family of the source: smpl, smplh or smplx"),
     Column("gender", "str", (), ("sequence",), "", "male, female or neutral"),
-    Column("fps", "float32", (), ("sequence",), "Hz", "frame rate of the stored frames (30)"),
+    Column("fps", "float32", (), ("sequence",), "Hz", f"frame rate of the stored frames ({TARGET_FPS:g})"),
     Column("source_fps", "float64", (), ("sequence",), "Hz", "frame rate of the source file"),
     Column("frame_offset", "int64", (), ("sequence",), "frames", "first row of this sequence in frame/*"),
     Column("frame_count", "int64", (), ("sequence",), "frames", "number of rows of this sequence in frame/*"),
@@ -117,7 +119,6 @@ FRAME_COLUMNS: tuple[Column, ...] = (
 )
 
 SEQUENCE_NAMES = tuple(c.name for c in SEQUENCE_COLUMNS)
-FRAME_NAMES = tuple(c.name for c in FRAME_COLUMNS)
 
 
 def schema_table() -> str:

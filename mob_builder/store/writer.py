@@ -12,6 +12,7 @@ import numpy as np
 import zarr
 
 from mob_builder import __version__
+from mob_builder.conventions import TARGET_FPS
 from mob_builder.errors import StoreError, StoreWriteError
 from mob_builder.process import SequenceRecord, VoxelSpec
 from mob_builder.store.lock import StoreLock, lock_file
@@ -49,7 +50,7 @@ CONVENTIONS = {
     "up": "+z",
     "handedness": "right",
     "units": "m",
-    "fps": 30,
+    "fps": round(TARGET_FPS),  # an integer in the attribute, as every store has it
     "rotations": "axis-angle (rad), parent-local",
     "occupancy": "True = solid scene (space the body never entered)",
     "occupancy_packing": "numpy.packbits, bitorder big, C order (x slowest, z fastest)",
@@ -114,9 +115,10 @@ def create_or_open_store(path: str | Path, spec: VoxelSpec) -> zarr.Group:
     if attrs[ATTR_VERSION] != SCHEMA_VERSION:
         raise StoreError(f"{path}: schema version {attrs[ATTR_VERSION]}, this builder writes {SCHEMA_VERSION}")
     stored = attrs.get(ATTR_META, {}).get("voxel_spec", {})
+    wanted = spec.to_dict()
     for key in ("unit", "padding", "fps"):
-        if key in stored and not math.isclose(stored[key], getattr(spec, key)):
-            raise StoreError(f"{path}: built with {key}={stored[key]}, asked for {getattr(spec, key)}; "
+        if key in stored and not math.isclose(stored[key], wanted[key]):
+            raise StoreError(f"{path}: built with {key}={stored[key]}, asked for {wanted[key]}; "
                              "use another --out for a different voxel spec")
     return root
 
