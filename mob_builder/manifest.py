@@ -13,7 +13,9 @@ from pathlib import Path
 
 import yaml
 
+from mob_builder.conventions import DEFAULT_PADDING, DEFAULT_UNIT
 from mob_builder.errors import ManifestError
+from mob_builder.splits import DEFAULT_TEST_FRACTION
 
 MANIFEST_DIR = Path(__file__).resolve().parents[1] / "manifests"
 
@@ -58,10 +60,10 @@ class BuildManifest:
 
     mob_manifest_version: int
     corpora: list
-    unit: float = 0.04
-    padding: float = 0.08
+    unit: float = DEFAULT_UNIT
+    padding: float = DEFAULT_PADDING
     body_model: str = "mannequin"
-    test_fraction: float = 0.014
+    test_fraction: float = DEFAULT_TEST_FRACTION
     store: str = "mob.zarr"
 
 

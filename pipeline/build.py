@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mob_builder.conventions import MAX_SEQUENCE_SECONDS
-from mob_builder.errors import MobError, StoreBusyError, StoreWriteError
+from mob_builder.errors import ManifestError, MobError, StoreBusyError, StoreWriteError
 from mob_builder.manifest import corpus_manifests, load_build_manifest
-from mob_builder.process import VoxelSpec
-from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
+from mob_builder.store.lock import StoreLock
 from mob_builder.store.reader import MobStore
 from pipeline.ingest import IngestSummary, ingest
-from pipeline.tasks import BodySpec
+from pipeline.options import BuildOptions, resolve
 
 
 @dataclass
@@ -42,18 +41,20 @@ class BuildSummary:
         return sum(r.failed for r in self.rows)
 
 
-def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | None = None, *,
-          only: list[str] | None = None, workers: int = 2, scheduler: str | None = None,
-          body: BodySpec | None = None, shard_size: int = 32, retry_failed: bool = False,
-          progress: bool = True, lock_timeout: float = DEFAULT_LOCK_TIMEOUT,
-          max_seconds: float | None = MAX_SEQUENCE_SECONDS) -> BuildSummary:
+def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | None = None,
+          options: BuildOptions | None = None, *, only: list[str] | None = None,
+          **changes: object) -> BuildSummary:
     """Ingest every corpus of the manifest found under ``data_root``; missing ones are reported.
-    ``max_seconds``: longest sequence ingested (see :func:`pipeline.ingest.ingest`).
+
+    ``options`` and keyword ``changes``: as for :func:`pipeline.ingest.ingest`, except that the
+    build manifest sets the voxel unit and padding, the test fraction and (unless
+    ``body_model`` is given) the body model, and each corpus manifest sets mirroring.
 
     Holds the store's writer lock for the whole build (``lock_timeout``: see ``ingest``); a
     store that cannot be written stops the build (``StoreWriteError``) instead of failing
     each remaining corpus in turn.
     """
+    options = resolve(options, changes)
     manifest_path = Path(manifest_path)
     manifest = load_build_manifest(manifest_path)
     corpora = corpus_manifests(manifest_path.parent / "corpora")
@@ -67,9 +68,12 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
         if unknown:
             raise MobError(f"--only names corpora not in {manifest_path}: {', '.join(sorted(unknown))}")
         selected = [e for e in manifest.corpora if e.name in only]
-    spec = VoxelSpec(unit=manifest.unit, padding=manifest.padding)
-    body = body or BodySpec(manifest.body_model)
-    with StoreLock(out, f"mob-builder build {manifest_path}", lock_timeout):
+    try:
+        options = options.replace(spec=dataclasses.replace(options.spec, unit=manifest.unit, padding=manifest.padding),
+                                  body=options.body(manifest.body_model), test_fraction=manifest.test_fraction)
+    except MobError as exc:
+        raise ManifestError(f"{manifest_path}: {exc}") from None
+    with StoreLock(out, f"mob-builder build {manifest_path}", options.lock_timeout):
         summary = BuildSummary(store=out)
         for entry in selected:
             info = corpora[entry.name]
@@ -80,10 +84,7 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
                 row.message = f"{folder} not found"
                 continue
             try:
-                result: IngestSummary = ingest(folder, out, info.adapter, workers=workers, scheduler=scheduler,
-                                               spec=spec, body=body, shard_size=shard_size, retry_failed=retry_failed,
-                                               test_fraction=manifest.test_fraction, mirror=info.mirror,
-                                               progress=progress, max_seconds=max_seconds)
+                result: IngestSummary = ingest(folder, out, info.adapter, options, mirror=info.mirror)
             except (StoreBusyError, StoreWriteError):
                 raise  # the store, not this corpus, is at fault
             except MobError as exc:

@@ -13,12 +13,9 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mob_builder.conventions import MAX_SEQUENCE_SECONDS
 from mob_builder.corpora import SourceRef, get_corpus, list_corpora
 from mob_builder.errors import MobError, StoreWriteError
-from mob_builder.process import VoxelSpec
-from mob_builder.splits import DEFAULT_TEST_FRACTION
-from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
+from mob_builder.store.lock import StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.store.writer import (
     commit_shards,
@@ -29,7 +26,8 @@ from mob_builder.store.writer import (
     remove_orphans,
 )
 from pipeline.cluster import executor
-from pipeline.tasks import BodySpec, ShardResult, ShardTask, build_shard
+from pipeline.options import BuildOptions, resolve
+from pipeline.tasks import ShardResult, ShardTask, build_shard
 
 #: Folder names that differ from registry names.
 CORPUS_ALIASES = {"aist++": "aistpp", "aist": "aistpp", "gta-human": "gta_human", "gtahuman": "gta_human",
@@ -135,40 +133,43 @@ def shard_name(batch: list[SourceRef], run_id: str) -> str:
     return f"s-{digest}-{run_id}"
 
 
-def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | None = None, *,
-           workers: int = 2, scheduler: str | None = None, spec: VoxelSpec = VoxelSpec(),
-           body: BodySpec = BodySpec(), shard_size: int = 32, retry_failed: bool = False,
-           test_fraction: float = DEFAULT_TEST_FRACTION, mirror: bool = False,
-           limit: int | None = None, progress: bool = True, corpus_options: dict | None = None,
-           lock_timeout: float = DEFAULT_LOCK_TIMEOUT,
-           max_seconds: float | None = MAX_SEQUENCE_SECONDS) -> IngestSummary:
+def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | None = None,
+           options: BuildOptions | None = None, *, limit: int | None = None,
+           corpus_options: dict | None = None, **changes: object) -> IngestSummary:
     """Ingest every source file of one corpus folder into the store ``out``; resumable.
+
+    ``options``: how to build (:class:`~pipeline.options.BuildOptions`); keyword ``changes``
+    name its fields and replace them (``workers=0, progress=False``; ``body=BodySpec(...)`` sets
+    ``body_model`` and ``model_dir``). ``mirror=None`` takes the corpus's paper setting.
 
     Sources already committed (same corpus and content hash) are skipped, as are sources
     that failed before (unless ``retry_failed``). ``corpus_options`` go to the adapter (only
-    generic adapters take any, e.g. ``smplx_dict``'s up axis). A sequence longer than
-    ``max_seconds`` at its source rate fails before it is posed (None: no limit). Returns what this
-    run did.
+    generic adapters take any, e.g. ``smplx_dict``'s up axis). ``limit``: only the first N
+    source files. A sequence longer than ``max_seconds`` at its source rate fails before it is
+    posed (None: no limit). Returns what this run did.
 
     The run holds the store's writer lock (waiting up to ``lock_timeout`` seconds for another
     writer, else :class:`~mob_builder.errors.StoreBusyError`). A store that cannot be written
     (full disk, read-only...) stops the run with :class:`~mob_builder.errors.StoreWriteError`;
     what was committed before stays, and no source is recorded as failed for it.
     """
+    options = resolve(options, changes)
+    workers, scheduler, progress = options.workers, options.scheduler, options.progress
     started = time.time()
     source_dir = Path(source_dir).expanduser().resolve()
     if not source_dir.is_dir():
         raise MobError(f"{source_dir}: no such folder")
     corpus = corpus or corpus_from_folder(source_dir)
     adapter = get_corpus(corpus, corpus_options)
+    mirror = adapter.mirror if options.mirror is None else options.mirror
     paths = adapter.discover(source_dir)
     if limit is not None:
         paths = paths[:limit]
     if not paths:
         raise MobError(f"{source_dir}: no {corpus} source files (looked for {', '.join(adapter.patterns)})")
     out = str(Path(out).expanduser().resolve()) if "://" not in str(out) else str(out)
-    with StoreLock(out, f"mob-builder ingest {source_dir}", lock_timeout) as lock:
-        root = create_or_open_store(out, spec)
+    with StoreLock(out, f"mob-builder ingest {source_dir}", options.lock_timeout) as lock:
+        root = create_or_open_store(out, options.spec)
         summary = IngestSummary(store=out, corpus=corpus, files=len(paths))
         summary.orphans_removed = len(remove_orphans(root, lock))
 
@@ -179,7 +180,8 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
         refs, seen = [], set()
         for path, sha, size in hash_sources(adapter, paths, progress):
             key = (corpus, sha)
-            if key in done or key in skipped_before or (key in failed_before and not retry_failed) or key in seen:
+            retry = key in failed_before and options.retry_failed
+            if key in done or key in skipped_before or (key in failed_before and not retry) or key in seen:
                 summary.already += 1
                 continue
             seen.add(key)
@@ -187,11 +189,12 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
                                   sha256=sha, size=size))
 
         run_id = uuid.uuid4().hex[:6]
-        batches = plan_batches(refs, shard_size, workers)
+        batches = plan_batches(refs, options.shard_size, workers)
         tasks = [ShardTask(store=out, shard=shard_name(b, run_id), corpus=corpus, corpus_root=str(source_dir),
-                           sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())), spec=spec,
-                           body=body, test_fraction=test_fraction, mirror=mirror,
-                           torch_threads=1 if (workers or scheduler) else None, max_seconds=max_seconds)
+                           sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())),
+                           spec=options.spec, body=options.body(), test_fraction=options.test_fraction,
+                           mirror=mirror, torch_threads=1 if (workers or scheduler) else None,
+                           max_seconds=options.max_seconds)
                  for b in batches]
         bar = _progress(len(refs), f"ingest {corpus}", progress and bool(tasks))
         frames = _FrameBar() if progress and tasks and not workers and scheduler is None else None
@@ -206,7 +209,7 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
                              "reason": f"worker failed on this batch: {type(result).__name__}: {result}"}
                             for r in task.sources])
                     commit_shards(root, [result.entry] if result.entry else [], result.failed, result.skipped)
-                    if result.done and retry_failed:
+                    if result.done and options.retry_failed:
                         forget_failures(root, {(d["corpus"], d["sha256"]) for d in result.done})
                     summary.ingested_files += len(result.done)
                     summary.sequences += sum(d["sequences"] for d in result.done)

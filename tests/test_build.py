@@ -7,7 +7,6 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from mob_builder.cli import app
 from mob_builder.corpora import get_corpus
 from mob_builder.errors import ManifestError
 from mob_builder.manifest import (
@@ -18,6 +17,7 @@ from mob_builder.manifest import (
 )
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
+from pipeline.cli import app
 from tests.corpus_fixtures import fixtures
 
 FIXTURES = fixtures()

@@ -12,9 +12,9 @@ import zarr
 from tests.factories import amass_npz
 from typer.testing import CliRunner
 
-from mob_builder.cli import app
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
+from pipeline.cli import app
 from pipeline.ingest import ingest
 
 

@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 from mob_builder import demo
-from mob_builder.cli import app
 from mob_builder.conventions import BODY_JOINT_NAMES
 from mob_builder.motion import MotionSequence, from_flat_poses
+from pipeline.cli import app
 
 J = {name: i for i, name in enumerate(BODY_JOINT_NAMES)}
 MOTION_KEYS = {"poses", "trans", "betas", "gender", "dmpls"}

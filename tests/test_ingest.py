@@ -11,9 +11,9 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from mob_builder.cli import app
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
+from pipeline.cli import app
 from pipeline.ingest import ingest
 from tests.factories import amass_npz
 
@@ -111,7 +111,7 @@ def test_killed_build_resumes_without_duplicates(tmp_path):
     for i in range(count):
         amass_npz(root / f"S{i % 2}" / f"m{i}_poses.npz", num_frames=240, fps=120.0, seed=i, walk=0.5 + 0.1 * i)
     out = tmp_path / "mob.zarr"
-    cmd = [sys.executable, "-m", "mob_builder.cli", "ingest", str(root), "--out", str(out), "--workers", "1",
+    cmd = [sys.executable, "-m", "pipeline.cli", "ingest", str(root), "--out", str(out), "--workers", "1",
            "--shard-size", "1", "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120

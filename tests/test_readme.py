@@ -4,7 +4,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from mob_builder.cli import app
+from pipeline.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
 

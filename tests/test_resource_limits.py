@@ -26,12 +26,12 @@ from tests.corpus_fixtures import fixtures as fixture_modules
 from tests.factories import amass_npz
 from typer.testing import CliRunner
 
-from mob_builder.cli import app
 from mob_builder.corpora import get_corpus, readers
 from mob_builder.errors import SourceError
 from mob_builder.manifest import MANIFEST_DIR, load_build_manifest
 from mob_builder.motion import MotionSequence
 from mob_builder.store.reader import MobStore
+from pipeline.cli import app
 from pipeline.ingest import ingest
 
 CODE = Path(readers.__file__).resolve().parents[2]  # the checkout whose mob_builder is under test

@@ -139,7 +139,7 @@ def test_render_draws_a_sequence(small_store, tmp_path):
     from PIL import Image
     from typer.testing import CliRunner
 
-    from mob_builder.cli import app
+    from pipeline.cli import app
 
     sid = str(MobStore(str(small_store)).table["sequence_id"][1])
     out = tmp_path / "seq.png"

@@ -15,11 +15,11 @@ import zarr
 from tests.factories import amass_npz
 from typer.testing import CliRunner
 
-from mob_builder.cli import app
 from mob_builder.errors import StoreBusyError
 from mob_builder.store.lock import StoreLock, lock_file
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
+from pipeline.cli import app
 from pipeline.ingest import ingest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,7 +45,7 @@ def hooked(store, name, records):
     (flags / "written").touch()
     time.sleep(600)
 tasks.write_shard = hooked
-from mob_builder.cli import app
+from pipeline.cli import app
 app(sys.argv[1:], prog_name="mob-builder")
 """
 

@@ -10,11 +10,11 @@ from tests.factories import amass_npz
 from typer.testing import CliRunner
 from zarr.storage import LocalStore
 
-from mob_builder.cli import app
 from mob_builder.process import VoxelSpec
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
 from mob_builder.store.writer import create_or_open_store
+from pipeline.cli import app
 
 
 def full_disk(monkeypatch, fails):

@@ -1,4 +1,8 @@
-"""``mob-builder``: build, check and inspect MOB stores."""
+"""``mob-builder``: build, check and inspect MOB stores (the console entry point).
+
+It lives in ``pipeline`` because ``ingest``, ``build`` and ``windows`` run on the pipeline;
+``mob_builder`` never imports ``pipeline``. Run it as ``mob-builder`` or ``python -m pipeline.cli``.
+"""
 
 from __future__ import annotations
 
@@ -10,13 +14,41 @@ from typing import Annotated
 
 import typer
 
-from mob_builder.conventions import DEFAULT_PADDING, DEFAULT_UNIT, MAX_SEQUENCE_SECONDS
+from mob_builder.conventions import (
+    DEFAULT_PADDING,
+    DEFAULT_SHARD_SIZE,
+    DEFAULT_UNIT,
+    MAX_SEQUENCE_SECONDS,
+    TARGET_FPS,
+)
 from mob_builder.errors import MobError, StoreBusyError, StoreWriteError
+from mob_builder.splits import DEFAULT_TEST_FRACTION
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT
+
+#: Exit status of a usage error: bad arguments, or a file or folder named on the command line that
+#: is missing or unusable (no such folder, a bad manifest, a path that is not a MOB store).
+USAGE_ERROR = 2
+#: Exit status of a run that failed: validation found errors, a windows build failed, or the store
+#: is held by another writer or cannot be written (full disk, read-only...).
+RUN_FAILED = 1
+#: ``ingest`` and ``build`` exit with the number of failed sources, at most this.
+MAX_FAILED_EXIT = 100
+
+EXIT_CODES = f"""Exit status:
+  0   success
+  1   the run failed: validate found errors, a windows build failed,
+      or the store is busy (another writer) or cannot be written
+  2   usage error: bad arguments, or a file or folder named on the
+      command line is missing or unusable (no such folder, a bad
+      manifest, not a MOB store)
+  N   ingest and build: N sources failed (at most {MAX_FAILED_EXIT}; listed by
+      `mob-builder info STORE --failures`): there, 1 and 2 can also
+      mean one or two failed sources"""
 
 app = typer.Typer(
     help="Build MOB (Motion Occupancy Base) stores: motion corpora -> (motion, scene occupancy) pairs "
-         "in Zarr v3. World frame: z up, metres, 30 FPS; occupancy True = solid scene.",
+         f"in Zarr v3. World frame: z up, metres, {TARGET_FPS:g} FPS; occupancy True = solid scene.",
+    epilog=EXIT_CODES,
     no_args_is_help=True,
     pretty_exceptions_show_locals=False,
     add_completion=False,
@@ -32,13 +64,21 @@ MAX_SECONDS_HELP = ("Longest sequence ingested, in seconds at its source rate; a
                     "posed (rerun with a larger value and --retry-failed to take it). 0 = no limit.")
 
 
-def _fail(exc: Exception, code: int = 2) -> typer.Exit:
+def _fail(exc: Exception, code: int = USAGE_ERROR) -> typer.Exit:
     typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
     return typer.Exit(code)
 
 
-#: Exit status of a run stopped by its store (another writer holds it, or it cannot be written).
-STORE_RUN_FAILED = 1
+def _open_store(store: Path):
+    """The store named on the command line, or a usage error (exit 2) naming it."""
+    from mob_builder.store.reader import MobStore
+
+    try:
+        return MobStore(str(store))
+    except MobError as exc:
+        raise _fail(exc) from None
+
+
 LockTimeout = Annotated[float, typer.Option(
     help="Seconds to wait while another writer holds the store's lock, showing who; 0 = refuse at once.")]
 
@@ -54,9 +94,9 @@ def ingest(
     padding: Annotated[float, typer.Option(help="Free margin around the body's bounding box, metres.")] = DEFAULT_PADDING,
     body_model: Annotated[BodyModelName, typer.Option(help="mannequin: embedded, no files; smplx: real SMPL/SMPL-H/SMPL-X from --model-dir.")] = BodyModelName.mannequin,
     model_dir: Annotated[Path | None, typer.Option(help="Folder with SMPL/SMPL-H/SMPL-X model files (for --body-model smplx).", envvar="SMPL_MODEL_DIR")] = None,
-    shard_size: Annotated[int, typer.Option(help="At most this many source files per shard.")] = 32,
+    shard_size: Annotated[int, typer.Option(help="At most this many source files per shard.")] = DEFAULT_SHARD_SIZE,
     mirror: Annotated[bool | None, typer.Option("--mirror/--no-mirror", help="Also store mirrored copies; default: the corpus's paper setting (all but AMASS).")] = None,
-    test_fraction: Annotated[float, typer.Option(help="Fraction of captures held out as the test split.")] = 0.014,
+    test_fraction: Annotated[float, typer.Option(help="Fraction of captures held out as the test split.")] = DEFAULT_TEST_FRACTION,
     retry_failed: Annotated[bool, typer.Option(help="Retry sources that failed in an earlier run.")] = False,
     limit: Annotated[int | None, typer.Option(help="Only the first N source files (smoke runs).")] = None,
     source_up: Annotated[str | None, typer.Option(help="Generic adapters (smplx_dict): up axis of the files, z or y.")] = None,
@@ -72,27 +112,20 @@ def ingest(
     another writer or cannot be written (full disk, read-only...: no source is blamed).
     Failures are listed in the store's build report (`mob-builder info STORE --failures`).
     """
-    from mob_builder.corpora import get_corpus
     from mob_builder.process import VoxelSpec
-    from pipeline.ingest import corpus_from_folder
     from pipeline.ingest import ingest as run_ingest
-    from pipeline.tasks import BodySpec
+    from pipeline.options import BuildOptions
 
     try:
-        name = corpus or corpus_from_folder(source_dir)
-        options = {k: v for k, v in (("up", source_up), ("fps", source_fps)) if v is not None}
-        adapter = get_corpus(name, options)
-        do_mirror = adapter.mirror if mirror is None else mirror
-        summary = run_ingest(
-            source_dir, out, name, workers=workers, scheduler=scheduler,
-            spec=VoxelSpec(unit=unit, padding=padding),
-            body=BodySpec(body_model.value, str(model_dir) if model_dir else None),
-            shard_size=shard_size, retry_failed=retry_failed, test_fraction=test_fraction,
-            mirror=do_mirror, limit=limit, progress=progress, corpus_options=options, lock_timeout=lock_timeout,
-            max_seconds=max_seconds if max_seconds > 0 else None,
-        )
+        options = BuildOptions(
+            spec=VoxelSpec(unit=unit, padding=padding), body_model=body_model.value,
+            model_dir=str(model_dir) if model_dir else None, shard_size=shard_size, test_fraction=test_fraction,
+            mirror=mirror, max_seconds=max_seconds if max_seconds > 0 else None, retry_failed=retry_failed,
+            lock_timeout=lock_timeout, workers=workers, scheduler=scheduler, progress=progress)
+        corpus_options = {k: v for k, v in (("up", source_up), ("fps", source_fps)) if v is not None}
+        summary = run_ingest(source_dir, out, corpus, options, limit=limit, corpus_options=corpus_options)
     except (StoreBusyError, StoreWriteError) as exc:
-        raise _fail(exc, STORE_RUN_FAILED) from None
+        raise _fail(exc, RUN_FAILED) from None
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(
@@ -104,7 +137,7 @@ def ingest(
         typer.echo(f"  skipped {item['source_id']}: {item['reason']}")
     for item in summary.failed:
         typer.secho(f"  FAILED {item['source_id']}: {item['reason']}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(min(len(summary.failed), 100))
+    raise typer.Exit(min(len(summary.failed), MAX_FAILED_EXIT))
 
 
 @app.command()
@@ -117,7 +150,7 @@ def build(
     scheduler: Annotated[str | None, typer.Option(help="Address of a running dask scheduler.")] = None,
     body_model: Annotated[BodyModelName | None, typer.Option(help="Override the manifest's body model.")] = None,
     model_dir: Annotated[Path | None, typer.Option(help="SMPL/SMPL-H/SMPL-X model folder (for smplx).", envvar="SMPL_MODEL_DIR")] = None,
-    shard_size: Annotated[int, typer.Option(help="At most this many source files per shard.")] = 32,
+    shard_size: Annotated[int, typer.Option(help="At most this many source files per shard.")] = DEFAULT_SHARD_SIZE,
     retry_failed: Annotated[bool, typer.Option(help="Retry sources that failed in an earlier run.")] = False,
     max_seconds: Annotated[float, typer.Option(help=MAX_SECONDS_HELP)] = MAX_SEQUENCE_SECONDS,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
@@ -130,27 +163,22 @@ def build(
     Exit status: the number of failed sources (at most 100), 2 for a usage error, 1 when the
     store is held by another writer or cannot be written.
     """
-    from mob_builder.manifest import load_build_manifest
     from pipeline.build import build as run_build
     from pipeline.build import format_build_table
-    from pipeline.tasks import BodySpec
+    from pipeline.options import BuildOptions
 
     try:
-        body = None
-        if body_model is not None:
-            body = BodySpec(body_model.value, str(model_dir) if model_dir else None)
-        elif model_dir is not None:
-            body = BodySpec(load_build_manifest(manifest).body_model, str(model_dir))
-        summary = run_build(manifest, data_root, out, only=only.split(",") if only else None, workers=workers,
-                            scheduler=scheduler, body=body, shard_size=shard_size, retry_failed=retry_failed,
-                            progress=progress, lock_timeout=lock_timeout,
-                            max_seconds=max_seconds if max_seconds > 0 else None)
+        options = BuildOptions(
+            body_model=body_model.value if body_model else None, model_dir=str(model_dir) if model_dir else None,
+            shard_size=shard_size, max_seconds=max_seconds if max_seconds > 0 else None, retry_failed=retry_failed,
+            lock_timeout=lock_timeout, workers=workers, scheduler=scheduler, progress=progress)
+        summary = run_build(manifest, data_root, out, options, only=only.split(",") if only else None)
     except (StoreBusyError, StoreWriteError) as exc:
-        raise _fail(exc, STORE_RUN_FAILED) from None
+        raise _fail(exc, RUN_FAILED) from None
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(format_build_table(summary))
-    raise typer.Exit(min(summary.failed, 100))
+    raise typer.Exit(min(summary.failed, MAX_FAILED_EXIT))
 
 
 @app.command()
@@ -192,14 +220,18 @@ def windows(
     lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
 ) -> None:
     """Add controller training windows (features at 10 FPS, all three phases, and ground-truth
-    canonical occupancy) to every shard, then the store's normalisation statistics. Resumable."""
+    canonical occupancy) to every shard, then the store's normalisation statistics. Resumable.
+
+    Exit status: 0 when done; 1 when a shard's windows fail or the store is busy or cannot be
+    written; 2 for a usage error (a STORE that is not a readable MOB store)."""
     from pipeline.windows import build_windows
 
+    _open_store(store)
     try:
         summary = build_windows(str(store), workers=workers, scheduler=scheduler, soft_contacts=soft_contacts,
                                 force=force, progress=progress, lock_timeout=lock_timeout)
     except MobError as exc:
-        raise _fail(exc, 1) from None
+        raise _fail(exc, RUN_FAILED) from None
     removed = f", removed {len(summary.removed)} leftover groups of an interrupted run" if summary.removed else ""
     typer.echo(f"{store}: {summary.shards} shards, {summary.already} already had windows, {summary.built} built "
                f"({summary.windows} windows){removed} in {summary.seconds:.1f} s")
@@ -210,16 +242,19 @@ def validate(
     store: Annotated[Path, typer.Argument(help="Store to check.")],
     quick: Annotated[bool, typer.Option(help="Skip unpacking volumes (structure checks only).")] = False,
 ) -> None:
-    """Check every schema invariant of a store; exit 1 with the problems listed if any fails."""
+    """Check every schema invariant of a store; exit 1 with the problems listed if any fails
+    (a folder that is not a MOB store included), 2 when STORE does not exist."""
     from mob_builder.store.validate import validate_store
 
+    if "://" not in str(store) and not store.exists():
+        raise _fail(MobError(f"{store}: no such store"))
     problems = validate_store(str(store), deep=not quick)
     errors = [p for p in problems if p.level == "error"]
     for problem in problems:
         typer.secho(str(problem), fg=typer.colors.RED if problem.level == "error" else typer.colors.YELLOW, err=True)
     if errors:
         typer.secho(f"{store}: INVALID ({len(errors)} errors)", fg=typer.colors.RED, err=True)
-        raise typer.Exit(1)
+        raise typer.Exit(RUN_FAILED)
     typer.echo(f"{store}: valid MOB store")
 
 
@@ -241,7 +276,7 @@ def repair(
     try:
         result = repair_store(str(store), dry_run=dry_run, lock_timeout=lock_timeout)
     except (StoreBusyError, StoreWriteError) as exc:
-        raise _fail(exc, STORE_RUN_FAILED) from None
+        raise _fail(exc, RUN_FAILED) from None
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(format_repair(result))
