@@ -12,8 +12,24 @@ from mob_builder.errors import MobError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_show_locals=False)
 
+#: Exit status of a usage error: bad arguments or config, or inputs that cannot start the run.
+USAGE_ERROR = 2
+#: Exit status of a training run that failed after it started (the last good checkpoint stays).
+RUN_FAILED = 1
 
-@app.command()
+EXIT_CODES = """Exit status:
+  0   trained to the last iteration (or --max-steps)
+  1   training failed: a non-finite loss, or a shard met while training
+      that cannot be read or holds non-finite values (the last good
+      checkpoint is kept)
+  2   usage error: bad arguments or config (unknown key, bad value, no
+      such config file); a store that is missing, unreadable or has no
+      windows; --resume without a usable checkpoint (none, refused,
+      unreadable, or of another model config or loader setting);
+      --device cuda without CUDA"""
+
+
+@app.command(epilog=EXIT_CODES)
 def train(
     shards: Annotated[list[str], typer.Option("--shards", help="MOB store(s) with windows (path or fsspec URL); repeat for several.")],
     config: Annotated[str, typer.Option(help="'paper', 'tiny' or a YAML file (with optional 'preset:' and model/loss/train sections).")] = "paper",
@@ -29,8 +45,13 @@ def train(
 ) -> None:
     """Train with scheduled sampling over 4-step rollouts (paper section 3.4); multi-GPU with
     `torchrun --nproc_per_node N -m hoi_controller.cli ...`. Checkpoints every train.checkpoint_every
-    iterations and at the end in OUT/checkpoints."""
-    from hoi_controller.train import RunOptions
+    iterations and at the end in OUT/checkpoints.
+
+    --resume continues from the latest checkpoint with the config given here: the model
+    section, batch size, rollout, goal sampling, seed, loader workers and optimiser must be
+    the checkpoint's (a difference is an error naming the keys); any other change (--set
+    train.lr=..., loss weights, iterations) applies and is printed."""
+    from hoi_controller.train import RunOptions, TrainingInputError
     from hoi_controller.train import train as run
 
     try:
@@ -40,9 +61,12 @@ def train(
                              max_steps=max_steps, compile=compile, progress=progress, tensorboard=tensorboard,
                              skip_bad_shards=skip_bad_shards)
         summary = run(cfg, options, log=typer.echo)
-    except (MobError, ConfigError, FileNotFoundError) as exc:
+    except (ConfigError, TrainingInputError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(USAGE_ERROR) from None
+    except MobError as exc:  # TrainingError: the run started and failed
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(RUN_FAILED) from None
     if summary["rank"] != 0:
         return
     last = summary["history"][-1] if summary["history"] else {}

@@ -18,9 +18,12 @@ eta_min 1e-6), gradient clipping; bf16 autocast and optional ``torch.compile`` o
 multi-GPU and multi-node through ``torchrun`` (DDP; the loader splits shards by rank).
 Checkpoints hold model, optimiser, scheduler, loader position, every RNG state, the resolved
 config, the feature-layout version, the normalisation statistics and the code version, so
-``--resume`` continues exactly. They hold only tensors, plain containers, strings and numbers, and
-are read with ``torch.load(weights_only=True)``: a file that needs anything else to load (a
-pickled callable, i.e. code) is refused naming the file and what it references. A shard with
+``--resume`` continues exactly. A resumed run takes the config it is given (``--set`` included)
+and logs what differs from the checkpoint's; only the model section and the keys the loader's
+position and the optimiser's state depend on must match (:func:`resume_config`). Checkpoints
+hold only tensors, plain containers, strings and numbers, and are read with
+``torch.load(weights_only=True)``: a file that needs anything else to load (a pickled callable,
+i.e. code) is refused naming the file and what it references. A shard with
 non-finite inputs stops training naming the shard and the array (``--skip-bad-shards`` skips it);
 a non-finite loss on finite inputs stops it naming the iteration and every shard of the batch.
 The last good checkpoint is kept either way.
@@ -29,7 +32,6 @@ The last good checkpoint is kept either way.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 import os
 import pickle
@@ -37,6 +39,7 @@ import random
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,7 +70,28 @@ CHECKPOINT_KEYS = ("checkpoint_version", "step", "model", "optimizer", "schedule
 
 
 class TrainingError(MobError):
-    """Training cannot start or cannot go on (bad store, incompatible checkpoint, NaN loss)."""
+    """Training cannot start or cannot go on (bad store, incompatible checkpoint, NaN loss).
+
+    Raised as such, it is a failure of the run (``hoi-train`` exits 1); its subclass
+    :class:`TrainingInputError` is a problem of what the run was given (exit 2).
+    """
+
+
+class TrainingInputError(TrainingError):
+    """What the run was given cannot start it, found before the first iteration: a store that is
+    missing, unreadable or without windows, a checkpoint to resume that is missing, refused or
+    does not fit the config, an unavailable device."""
+
+
+#: Config keys a resumed run must share with its checkpoint besides the whole ``model`` section:
+#: the loader's saved position means something only for the same batches (size, rollout, goals,
+#: seed, loader workers), and the optimiser's state only for the same algorithm.
+RESUME_FIXED_KEYS = ("train.batch_size", "train.rollout_steps", "train.goal_horizon", "train.goal_keep_prob",
+                     "train.goal_drop_all_prob", "train.seed", "train.num_workers", "train.optimizer")
+#: Config keys of the learning-rate schedule and the optimiser's settings: a resumed run that
+#: changes one continues on the new schedule at its own iteration.
+SCHEDULE_KEYS = ("train.lr", "train.lr_min", "train.restart_epochs", "train.restart_mult",
+                 "train.iterations_per_epoch", "train.weight_decay")
 
 
 @dataclass
@@ -99,7 +123,7 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise TrainingError("--device cuda, but torch sees no CUDA device")
+        raise TrainingInputError("--device cuda, but torch sees no CUDA device")
     return torch.device(name)
 
 
@@ -278,7 +302,7 @@ def load_checkpoint(path: Path) -> dict:
     strings and numbers only, plus numpy's array reconstructors for format-1 files (never code).
 
     Anything else (a file that is not a checkpoint, truncated, referencing other globals, of
-    another format or feature layout) raises one-line :class:`TrainingError` naming the file.
+    another format or feature layout) raises one-line :class:`TrainingInputError` naming the file.
     """
     try:
         with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
@@ -286,26 +310,26 @@ def load_checkpoint(path: Path) -> dict:
     except pickle.UnpicklingError as exc:
         foreign = _foreign_globals(path)
         if foreign:  # torch's own message suggests weights_only=False, which is exactly what we refuse
-            raise TrainingError(f"{path}: refused: it references {', '.join(foreign)}, which no hoi-train "
-                                "checkpoint holds (loading it could run code); delete it to resume from the "
-                                "checkpoint before") from None
-        raise TrainingError(f"{path}: not a readable checkpoint (its pickle is malformed or holds objects other "
-                            "than tensors, plain containers, strings and numbers)") from None
+            raise TrainingInputError(f"{path}: refused: it references {', '.join(foreign)}, which no hoi-train "
+                                     "checkpoint holds (loading it could run code); delete it to resume from the "
+                                     "checkpoint before") from None
+        raise TrainingInputError(f"{path}: not a readable checkpoint (its pickle is malformed or holds objects other "
+                                 "than tensors, plain containers, strings and numbers)") from None
     except Exception as exc:  # truncated, not a torch file, unreadable
         first = (str(exc).strip().splitlines() or [""])[0]
-        raise TrainingError(f"{path}: not a readable checkpoint (truncated or not a torch file: "
-                            f"{type(exc).__name__}: {first})") from None
+        raise TrainingInputError(f"{path}: not a readable checkpoint (truncated or not a torch file: "
+                                 f"{type(exc).__name__}: {first})") from None
     if not isinstance(payload, dict):
-        raise TrainingError(f"{path}: not a hoi-train checkpoint (it holds a {type(payload).__name__})")
+        raise TrainingInputError(f"{path}: not a hoi-train checkpoint (it holds a {type(payload).__name__})")
     if payload.get("checkpoint_version") not in READABLE_CHECKPOINTS:
-        raise TrainingError(f"{path}: checkpoint format {payload.get('checkpoint_version')}, this code reads "
-                            f"{', '.join(map(str, READABLE_CHECKPOINTS))}")
+        raise TrainingInputError(f"{path}: checkpoint format {payload.get('checkpoint_version')}, this code reads "
+                                 f"{', '.join(map(str, READABLE_CHECKPOINTS))}")
     missing = [key for key in CHECKPOINT_KEYS if key not in payload]
     if missing:
-        raise TrainingError(f"{path}: not a complete hoi-train checkpoint (missing {', '.join(missing)})")
+        raise TrainingInputError(f"{path}: not a complete hoi-train checkpoint (missing {', '.join(missing)})")
     if payload.get("feature_layout_version") != FEATURE_LAYOUT_VERSION:
-        raise TrainingError(f"{path}: trained on feature layout v{payload.get('feature_layout_version')}, this code "
-                            f"and its stores use v{FEATURE_LAYOUT_VERSION}; it cannot continue on them")
+        raise TrainingInputError(f"{path}: trained on feature layout v{payload.get('feature_layout_version')}, "
+                                 f"this code and its stores use v{FEATURE_LAYOUT_VERSION}; it cannot continue on them")
     return payload
 
 
@@ -315,6 +339,41 @@ def make_scheduler(optimizer: torch.optim.Optimizer, config: Config):
     t = config.train
     return torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=t.restart_iterations,
                                                                 T_mult=t.restart_mult, eta_min=t.lr_min)
+
+
+def schedule_at(optimizer: torch.optim.Optimizer, config: Config, step: int):
+    """A scheduler for ``config`` at iteration ``step``, as if the run had used ``config`` from its
+    start; the optimiser's learning rate and weight decay are set to match (its moments stay)."""
+    for group in optimizer.param_groups:
+        group["lr"] = group["initial_lr"] = config.train.lr
+        group["weight_decay"] = config.train.weight_decay
+    scheduler = make_scheduler(optimizer, config)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "step() before optimizer.step()": a replay, not training
+        for _ in range(step):  # the same float steps as an uninterrupted run
+            scheduler.step()
+    return scheduler
+
+
+def _flat(config: Config) -> dict[str, object]:
+    return {f"{section}.{key}": value for section, values in config.to_dict().items() for key, value in values.items()}
+
+
+def resume_config(saved: Config, given: Config, path: Path) -> tuple[Config, dict[str, tuple[object, object]]]:
+    """The config a resumed run uses, and what changed against the checkpoint's (``{key: (old, new)}``).
+
+    ``given`` wins, except that the ``model`` section and :data:`RESUME_FIXED_KEYS` must equal the
+    checkpoint's: otherwise :class:`TrainingInputError` names each differing key with both values.
+    """
+    old, new = _flat(saved), _flat(given)
+    differ = [key for key in new if old.get(key) != new[key]]
+    fixed = [key for key in differ if key.startswith("model.") or key in RESUME_FIXED_KEYS]
+    if fixed:
+        listed = ", ".join(f"{key} (checkpoint {old.get(key)!r}, given {new[key]!r})" for key in fixed)
+        again = " ".join(f"--set {key}={old.get(key)}" for key in fixed)
+        raise TrainingInputError(f"{path}: cannot resume with a different {listed}: the model and the loader's "
+                                 f"position depend on them; resume with the checkpoint's values ({again})")
+    return given, {key: (old.get(key), new[key]) for key in differ}
 
 
 def make_optimizer(model: torch.nn.Module, config: Config) -> torch.optim.Optimizer:
@@ -331,8 +390,8 @@ def batches(loader: WindowLoader) -> Iterator[dict]:
             empty = False
             yield batch
         if empty:
-            raise TrainingError(f"the training split yields no full batch of {loader.dataset.batch_size} examples "
-                                "(too few or too short sequences for this batch size?)")
+            raise TrainingInputError(f"the training split yields no full batch of {loader.dataset.batch_size} examples "
+                                     "(too few or too short sequences for this batch size?)")
 
 
 def describe_batch(batch: dict, stores: list[str], dataset: WindowDataset) -> str:
@@ -358,22 +417,34 @@ def non_finite_inputs(batch: dict) -> list[str]:
 
 
 def train(config: Config, options: RunOptions, log=print) -> dict:
-    """Run (or resume) training; returns a summary (last losses, steps, seconds, checkpoint)."""
+    """Run (or resume) training; returns a summary (last losses, steps, seconds, checkpoint).
+
+    Resuming (``options.resume``) continues from the latest checkpoint in ``options.out`` with
+    ``config``: the model section and :data:`RESUME_FIXED_KEYS` must match the checkpoint's
+    (:func:`resume_config`); every other key takes the given value, and each change against the
+    checkpoint's config is logged. A changed learning-rate schedule (:data:`SCHEDULE_KEYS`)
+    continues at the resumed iteration of the new schedule. With no change the run continues
+    exactly as if uninterrupted.
+
+    Raises :class:`TrainingInputError` for unusable inputs (found before the first iteration)
+    and :class:`TrainingError` when training itself fails (non-finite loss, a bad shard met).
+    """
     device = resolve_device(options.device)
     rank, world, device = init_distributed(device)
     main = rank == 0
     t = config.train
     out = Path(options.out)
-    payload = None
+    payload, changed = None, {}
     if options.resume:
         path = latest_checkpoint(out)
         if path is None:
-            raise TrainingError(f"--resume: no checkpoint in {out / 'checkpoints'}")
+            raise TrainingInputError(f"--resume: no checkpoint in {out / 'checkpoints'}")
         payload = load_checkpoint(path)
-        saved = Config.from_dict(payload["config"])
-        if dataclasses.asdict(saved.model) != dataclasses.asdict(config.model):
-            raise TrainingError(f"{path}: its model config differs from the one given; resume with the same config")
-        config = saved
+        try:
+            saved = Config.from_dict(payload["config"])
+        except MobError as exc:
+            raise TrainingInputError(f"{path}: its config does not read: {exc}") from None
+        config, changed = resume_config(saved, config, path)
         t = config.train
     torch.manual_seed(t.seed + rank)
     np.random.seed(t.seed + rank)
@@ -387,7 +458,7 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
                                 drop_last=True, rank=rank, world_size=world, skip_bad_shards=options.skip_bad_shards)
         stats = payload["stats"] if payload else load_stats(options.stores)
     except MobError as exc:
-        raise TrainingError(str(exc)) from exc
+        raise TrainingInputError(str(exc)) from exc
     loader = WindowLoader(dataset, num_workers=t.num_workers, pin_memory=device.type == "cuda")
     model = Controller(config.model, stats).to(device)
     optimizer = make_optimizer(model, config)
@@ -403,7 +474,13 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
             start = int(payload["step"])
         except (RuntimeError, ValueError, KeyError, TypeError, AttributeError) as exc:
             first = (str(exc).strip().splitlines() or [""])[0]
-            raise TrainingError(f"{path}: does not fit this run ({type(exc).__name__}: {first})") from exc
+            raise TrainingInputError(f"{path}: does not fit this run ({type(exc).__name__}: {first})") from exc
+        if changed.keys() & set(SCHEDULE_KEYS):
+            scheduler = schedule_at(optimizer, config, start)
+        if main:
+            listed = "; ".join(f"{key} {old!r} -> {new!r}" for key, (old, new) in changed.items())
+            log(f"resuming {path} at iteration {start}; "
+                + (f"changed against its config: {listed}" if changed else "config as in the checkpoint"))
     if options.compile:
         model.forward = torch.compile(model.forward)  # the network; the rollout around it stays eager
     runner: torch.nn.Module = Rollout(model, config)

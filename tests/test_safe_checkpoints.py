@@ -184,9 +184,10 @@ def spoil_shard(store, tmp_path, number, array="x"):
 def test_non_finite_shard_stops_training_naming_it_or_is_skipped(trained, store, tmp_path, caplog):
     spoilt, name = spoil_shard(store, tmp_path, 1)
     out, good = copy_run(trained, tmp_path)
-    result = cli(spoilt, out, "--resume", "--max-steps", "3", "--set", "train.num_workers=2")  # from loader workers
-    assert result.exit_code == 2, result.output
-    line = result.output.strip()
+    result = cli(spoilt, out, "--resume", "--max-steps", "3", "--set", "train.num_workers=0")
+    assert result.exit_code == 1, result.output  # met while training: a failure of the run
+    assert result.stdout.startswith(f"resuming {good} at iteration 2")
+    line = result.stderr.strip()
     assert line.startswith(f"error: {spoilt}: shard '{name}': windows/x holds non-finite values (NaN or inf) in 1 of")
     assert line.endswith(f"(--skip-bad-shards skips such shards); last good checkpoint: {good}")
     assert "\n" not in line and "Traceback" not in line and "non-finite loss" not in line

@@ -10,6 +10,7 @@ import torch
 import zarr
 from typer.testing import CliRunner
 
+import hoi_controller.train as train_module
 from hoi_controller.cli import app
 from hoi_controller.config import load_config
 from hoi_controller.train import (
@@ -17,6 +18,7 @@ from hoi_controller.train import (
     TrainingError,
     latest_checkpoint,
     load_checkpoint,
+    make_scheduler,
     train,
 )
 from mob_builder.demo import write_demo_corpus
@@ -68,6 +70,75 @@ def test_resume_continues_exactly(demo_store, tmp_path):
     for key in ("model", "optimizer", "scheduler", "loader", "rng", "config", "stats", "code_version"):
         assert key in payload
     assert payload["step"] == 8
+
+
+def scheduled_lrs(config, steps: int) -> list[float]:
+    """The learning rate after each of the first ``steps`` iterations of a run with ``config``."""
+    optimizer = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=config.train.lr)
+    scheduler = make_scheduler(optimizer, config)
+    rates = []
+    for _ in range(steps):
+        optimizer.step()
+        scheduler.step()
+        rates.append(optimizer.param_groups[0]["lr"])
+    return rates
+
+
+def cli_run(store, out, *extra: str):
+    return CliRunner().invoke(app, ["--shards", str(store), "--config", "tiny", "--out", str(out), "--no-progress",
+                                    "--no-tensorboard", "--set", "train.batch_size=16", "--set", "train.num_workers=0",
+                                    "--set", "train.log_every=10", *extra])
+
+
+def test_resume_applies_the_given_overrides_and_says_what_changed(demo_store, tmp_path):
+    """--resume --set train.lr=... continues on the new schedule (as if the run had used it from
+    the start) and prints each key that differs from the checkpoint's config."""
+    out = tmp_path / "run"
+    first = cli_run(demo_store, out, "--max-steps", "2")
+    assert first.exit_code == 0, first.output
+    resumed = cli_run(demo_store, out, "--max-steps", "4", "--resume", "--set", "train.lr=5e-4",
+                      "--set", "loss.penetration_weight=0.5")
+    assert resumed.exit_code == 0, resumed.output
+    said = [line for line in resumed.output.splitlines() if line.startswith("resuming ")]
+    assert len(said) == 1 and "step-0000002.pt at iteration 2" in said[0], resumed.output
+    assert "train.lr 0.001 -> 0.0005" in said[0] and "loss.penetration_weight 2.0 -> 0.5" in said[0], said
+    payload = load_checkpoint(latest_checkpoint(out))
+    assert payload["step"] == 4
+    assert payload["config"]["train"]["lr"] == 5e-4 and payload["config"]["loss"]["penetration_weight"] == 0.5
+    new_schedule = scheduled_lrs(tiny("train.lr=5e-4"), 4)
+    assert payload["optimizer"]["param_groups"][0]["lr"] == pytest.approx(new_schedule[3], rel=1e-12)
+    assert payload["optimizer"]["param_groups"][0]["lr"] != pytest.approx(scheduled_lrs(tiny(), 4)[3], rel=1e-3)
+
+
+def test_resume_refuses_a_changed_model_or_loader_key_naming_it(demo_store, tmp_path):
+    out = tmp_path / "run"
+    assert cli_run(demo_store, out, "--max-steps", "1").exit_code == 0
+    model = cli_run(demo_store, out, "--max-steps", "2", "--resume", "--set", "model.d_model=32")
+    assert model.exit_code == 2, model.output
+    assert "model.d_model (checkpoint 64, given 32)" in model.output and "--set model.d_model=64" in model.output
+    loader = cli_run(demo_store, out, "--max-steps", "2", "--resume", "--set", "train.batch_size=8")
+    assert loader.exit_code == 2, loader.output
+    assert "train.batch_size (checkpoint 16, given 8)" in loader.output
+    assert latest_checkpoint(out).name == "step-0000001.pt"  # nothing trained
+
+
+def test_exit_codes_of_hoi_train(demo_store, tmp_path, monkeypatch):
+    """2: usage (arguments, config, inputs that cannot start the run); 1: training failed."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: [unclosed\n")
+    config = CliRunner().invoke(app, ["--shards", str(demo_store), "--config", str(bad)])
+    assert config.exit_code == 2 and f"error: {bad}: not valid YAML" in config.output, config.output
+    assert CliRunner().invoke(app, ["--config", "tiny"]).exit_code == 2  # no --shards
+    assert cli_run(tmp_path / "missing.zarr", tmp_path / "a", "--max-steps", "1").exit_code == 2
+    assert cli_run(demo_store, tmp_path / "b", "--max-steps", "1", "--resume").exit_code == 2  # no checkpoint
+    assert "Exit status:" in CliRunner().invoke(app, ["--help"]).output
+
+    real = train_module.controller_loss
+    monkeypatch.setattr(train_module, "controller_loss",
+                        lambda *a, **k: {key: value * float("nan") for key, value in real(*a, **k).items()})
+    diverged = cli_run(demo_store, tmp_path / "c", "--max-steps", "1")
+    assert diverged.exit_code == 1, diverged.output
+    assert diverged.output.startswith("error: non-finite loss at iteration 1"), diverged.output
 
 
 def test_cli_trains_and_writes_tensorboard_logs(demo_store, tmp_path):
