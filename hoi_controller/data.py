@@ -94,7 +94,6 @@ from mob_builder.windows import (
     ATTR_WINDOWS,
     FEATURE_WIDTHS,
     ROOT_STATS_ATTR,
-    STATS_GROUP,
     WINDOWS_GROUP,
     stats_group,
     windows_group,
