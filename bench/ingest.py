@@ -22,7 +22,7 @@ from mob_builder.body import load_body_model
 from mob_builder.corpora import get_corpus
 from mob_builder.demo import write_demo_corpus
 from mob_builder.grid import VoxelGrid
-from mob_builder.process import VoxelSpec
+from mob_builder.record import VoxelSpec
 from mob_builder.resample import resample
 from mob_builder.voxelize import MotionVoxelizer
 from pipeline.ingest import ingest

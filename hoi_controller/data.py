@@ -1,7 +1,7 @@
 """Streaming training batches over the windows of one or many MOB stores (:class:`WindowDataset`).
 
 An **example** is ``K + 1`` consecutive controller steps (10 FPS) of one run (one sequence at
-one phase offset, see :mod:`mob_builder.windows`), ``K = rollout`` (4: the paper's 4-step
+one phase offset, see :mod:`mob_builder.canonical.windows`), ``K = rollout`` (4: the paper's 4-step
 scheduled-sampling rollouts), plus a **goal** taken from a later step of the same run. Every
 ``K + 1`` consecutive windows of a run start one example ("run-start"). The dataset yields whole
 batches, dicts of tensors (``B`` examples; window arrays keep their stored dtypes):
@@ -37,7 +37,7 @@ one shared-memory segment (keeping any one tensor keeps the whole batch's memory
 The goal step is drawn uniformly from those of the ``1 .. goal_horizon`` steps after the last
 step (30 steps = 3 s) that the run has (the range is clipped to the run's last window, so no
 probability piles up on it); an example ending on its run's last window takes that window
-(offset 0). Goal targets of step ``i`` are ``mob_builder.features.goal_targets(goal_world,
+(offset 0). Goal targets of step ``i`` are ``mob_builder.canonical.features.goal_targets(goal_world,
 frame[:, i])``. Goal masking follows the paper:
 each part is kept with ``goal_keep_prob`` (0.5) and all parts are masked with
 ``goal_drop_all_prob`` (0.2).
@@ -79,10 +79,10 @@ import torch
 import zarr
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from mob_builder.canonical_occupancy import PACKED_BYTES, PackedVolumes
+from mob_builder.canonical.occupancy import PACKED_BYTES, PackedVolumes
 from mob_builder.conventions import GOAL_JOINTS
 from mob_builder.errors import StoreError
-from mob_builder.features import FEATURE_LAYOUT_VERSION
+from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
 from mob_builder.store.reader import MobStore
 from mob_builder.store.schema import (
     OCCUPANCY_BITS,
@@ -90,7 +90,7 @@ from mob_builder.store.schema import (
     SEQUENCE_GROUP,
     SHARDS_GROUP,
 )
-from mob_builder.windows import (
+from mob_builder.canonical.windows import (
     ATTR_WINDOWS,
     FEATURE_WIDTHS,
     ROOT_STATS_ATTR,
@@ -777,7 +777,7 @@ def load_stats(stores, storage_options: dict | None = None) -> dict[str, torch.T
     over the train windows of one store, or pooled over several (weighted by their train windows).
 
     Read from the root statistics group that ``mob-builder windows`` writes (``stats/``, or the
-    name the root attribute gives, see :func:`mob_builder.windows.stats_group`), as stored (constant
+    name the root attribute gives, see :func:`mob_builder.canonical.windows.stats_group`), as stored (constant
     features have std 0; :class:`hoi_controller.model.Normalizer` leaves those unscaled).
     """
     parts = []

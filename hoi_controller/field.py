@@ -13,7 +13,7 @@ the correction and the cap), so the choice of unit only matters for the ``|dp|^2
 the field loss.
 
 **Occupied voxels are scene voxels at the authors' 8 cm**: the batch's ``volumes``
-(:class:`~mob_builder.canonical_occupancy.PackedVolumes`, the fine scene volume of each
+(:class:`~mob_builder.canonical.occupancy.PackedVolumes`, the fine scene volume of each
 sequence, 4 cm in MOB, True = solid; outside the volume counts as solid) coarsened to
 ``field_unit`` (``ModelConfig.field_unit``, default 0.08 m; 0 = as they are) by the integer
 factor ``round(field_unit / unit)`` per volume, a coarse voxel **solid only where all its
@@ -91,14 +91,14 @@ from dataclasses import dataclass
 
 import torch
 
-from mob_builder.canonical_occupancy import (
+from mob_builder.canonical.occupancy import (
     CELL_SIZE,
     NUM_CELLS,
     DenseVolumes,
     PackedVolumes,
 )
 from mob_builder.conventions import BODY_JOINT_NAMES
-from mob_builder.features import (
+from mob_builder.canonical.features import (
     STATE_LAYOUT,
     STEP_SECONDS,
     TARGET_LAYOUT,
@@ -118,7 +118,7 @@ class SceneVolumes:
     """Scene volumes (True = solid) prepared for point and column lookups, on one device.
 
     solid ``[N]`` bool: the volumes unpacked, each padded by one solid voxel on every side and
-    concatenated (as :class:`~mob_builder.canonical_occupancy.DenseVolumes`); column_prefix
+    concatenated (as :class:`~mob_builder.canonical.occupancy.DenseVolumes`); column_prefix
     ``[N]`` (uint8, or a wider integer for columns over 255 voxels): the same layout holding,
     per voxel, the solid voxels at or below it in its padded column; starts ``[V]`` int64:
     first element of each padded volume; shapes ``[V, 3]`` int64 (unpadded); origins

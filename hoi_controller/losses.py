@@ -43,8 +43,8 @@ import torch
 
 from hoi_controller.config import LossConfig
 from hoi_controller.field import FieldOutput, SceneVolumes
-from mob_builder.canonical_occupancy import DenseVolumes, PackedVolumes
-from mob_builder.features import STATE_LAYOUT, TARGET_LAYOUT, frame_to_world
+from mob_builder.canonical.occupancy import DenseVolumes, PackedVolumes
+from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, frame_to_world
 
 MIN_SPEED = 1e-3  # m/step: below this the field ratio is taken as 0 (authors' code)
 

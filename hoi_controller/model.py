@@ -31,13 +31,13 @@ from torch import nn
 
 from hoi_controller.config import ModelConfig
 from hoi_controller.field import FIELD, FieldOutput, SceneVolumes, regulate
-from mob_builder.canonical_occupancy import (
+from mob_builder.canonical.occupancy import (
     CELLS,
     NUM_CELLS,
     DenseVolumes,
     PackedVolumes,
 )
-from mob_builder.features import GOAL_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.features import GOAL_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
 
 GOAL_PARTS = GOAL_WIDTH // 3  # root, left wrist, right wrist, left foot, right foot
 PATCH = 5  # cells per patch edge in the 125-token occupancy mode (5^3 patches of 5^3 cells)

@@ -7,7 +7,7 @@ rolls the model out over ``K`` steps with **scheduled sampling**: step 0 starts 
 truth; before each later step, every sample independently continues from the model's own
 prediction with probability ``p`` (rising linearly from 0 to 0.8 over 30 epochs of 500
 iterations, paper) or from the ground truth. A sample that continues from its prediction gets
-its next state and history from :func:`mob_builder.features.advance`, its canonical occupancy
+its next state and history from :func:`mob_builder.canonical.features.advance`, its canonical occupancy
 re-sampled at the predicted pose from its scene volume (:func:`canonical_occupancy`, the same
 function that made the ground truth), its goal re-expressed in the predicted frame, and its
 target's next state re-expressed in the predicted frame (so the loss pulls the rollout back to
@@ -52,9 +52,9 @@ from hoi_controller.data import WindowDataset, WindowLoader, load_stats
 from hoi_controller.losses import controller_loss
 from hoi_controller.model import Controller
 from mob_builder import __version__
-from mob_builder.canonical_occupancy import canonical_occupancy, unpack_occupancy
+from mob_builder.canonical.occupancy import canonical_occupancy, unpack_occupancy
 from mob_builder.errors import MobError, StoreError
-from mob_builder.features import (
+from mob_builder.canonical.features import (
     FEATURE_LAYOUT_VERSION,
     TARGET_LAYOUT,
     advance,
@@ -307,7 +307,7 @@ def load_checkpoint(path: Path) -> dict:
     try:
         with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
             payload = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
+    except pickle.UnpicklingError:
         foreign = _foreign_globals(path)
         if foreign:  # torch's own message suggests weights_only=False, which is exactly what we refuse
             raise TrainingInputError(f"{path}: refused: it references {', '.join(foreign)}, which no hoi-train "

@@ -18,7 +18,7 @@ import numpy as np
 
 from mob_builder.conventions import BODY_MIRROR_PERMUTATION, MIRROR_PERMUTATION
 from mob_builder.motion import MotionSequence
-from mob_builder.process import SequenceRecord
+from mob_builder.record import SequenceRecord
 from mob_builder.rotations import mirror_axis_angle
 from mob_builder.splits import MIRROR_SUFFIX
 

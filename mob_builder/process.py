@@ -7,22 +7,16 @@ the store writes what they return.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from mob_builder.body.base import DEFAULT_CHUNK, BodyModel, pose_chunks
-from mob_builder.conventions import (
-    DEFAULT_PADDING,
-    DEFAULT_UNIT,
-    FOOT_JOINTS,
-    MAX_SEQUENCE_SECONDS,
-    TARGET_FPS,
-)
+from mob_builder.conventions import FOOT_JOINTS, MAX_SEQUENCE_SECONDS, TARGET_FPS
 from mob_builder.errors import SourceError
-from mob_builder.grid import MAX_VOXELS, VoxelGrid
+from mob_builder.grid import VoxelGrid
 from mob_builder.motion import MotionSequence
+from mob_builder.record import SequenceRecord, VoxelSpec
 from mob_builder.resample import resample
 from mob_builder.voxelize import MotionVoxelizer
 
@@ -32,42 +26,6 @@ KEEP_POSED_BYTES = 512 * 1024 * 1024
 #: ``progress(stage, frames_done, frames_total)``, called after each chunk of frames; stage is
 #: "posing" (the bounds pass) or "voxelizing" (the occupancy pass).
 Progress = Callable[[str, int, int], None]
-
-
-@dataclass(frozen=True)
-class VoxelSpec:
-    """How sequence volumes are made. ``unit`` and ``padding`` in metres.
-
-    The frame rate is not a setting: every sequence is stored at
-    :data:`~mob_builder.conventions.TARGET_FPS`, which :meth:`to_dict` records as ``fps``.
-    """
-
-    unit: float = DEFAULT_UNIT
-    padding: float = DEFAULT_PADDING
-    max_voxels: int = MAX_VOXELS
-
-    def to_dict(self) -> dict:
-        """The store's ``voxel_spec`` attribute (``fps`` included, as every store has it)."""
-        return {"unit": self.unit, "padding": self.padding, "fps": TARGET_FPS, "max_voxels": self.max_voxels}
-
-
-@dataclass
-class SequenceRecord:
-    """A MOB sample: motion at 30 FPS on the floor, its joints, and its scene volume.
-
-    motion: the sequence at ``TARGET_FPS``, z up, translated so the lowest vertex of all frames
-        is at z = 0.
-    joints: ``[T, 22, 3]`` float32 metres, world, the posed body's SMPL joints.
-    grid: where ``scene`` sits.
-    scene: ``[X, Y, Z]`` bool, True = solid (space the body never entered).
-    info: provenance and diagnostics (body model, floor shift, unbalanced columns...).
-    """
-
-    motion: MotionSequence
-    joints: np.ndarray
-    grid: VoxelGrid
-    scene: np.ndarray
-    info: dict = field(default_factory=dict)
 
 
 def foot_rest_heights(body: BodyModel, seq: MotionSequence) -> np.ndarray:

@@ -3,7 +3,7 @@
 Quaternions are ``[..., 4]`` in ``(w, x, y, z)`` order. Axis-angle vectors are ``[..., 3]``
 radians (direction = axis, norm = angle). Matrices are ``[..., 3, 3]`` and act on column
 vectors (``p_world = R @ p_local``). The controller's 6D form and the batched torch versions
-live in :mod:`mob_builder.geometry`.
+live in :mod:`mob_builder.canonical.geometry`.
 """
 
 from __future__ import annotations

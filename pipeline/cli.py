@@ -112,7 +112,7 @@ def ingest(
     another writer or cannot be written (full disk, read-only...: no source is blamed).
     Failures are listed in the store's build report (`mob-builder info STORE --failures`).
     """
-    from mob_builder.process import VoxelSpec
+    from mob_builder.record import VoxelSpec
     from pipeline.ingest import ingest as run_ingest
     from pipeline.options import BuildOptions
 
@@ -325,9 +325,9 @@ def render(
 @app.command()
 def schema() -> None:
     """Print the store schema (arrays of a shard), the windows layout and the feature table (Markdown)."""
-    from mob_builder.features import FEATURE_LAYOUT_VERSION, feature_table
+    from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION, feature_table
     from mob_builder.store.schema import SCHEMA_VERSION, schema_table
-    from mob_builder.windows import windows_table
+    from mob_builder.canonical.windows import windows_table
 
     typer.echo(f"### Shard arrays (schema v{SCHEMA_VERSION})\n\n{schema_table()}\n")
     typer.echo(f"### Windows (`windows/` of each shard)\n\n{windows_table()}\n")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from mob_builder.conventions import DEFAULT_SHARD_SIZE, MAX_SEQUENCE_SECONDS
 from mob_builder.errors import MobError
-from mob_builder.process import VoxelSpec
+from mob_builder.record import VoxelSpec
 from mob_builder.splits import DEFAULT_TEST_FRACTION
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT
 from pipeline.tasks import BodySpec

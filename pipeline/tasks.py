@@ -17,7 +17,8 @@ from mob_builder.body import BodyModel, load_body_model
 from mob_builder.conventions import MAX_SEQUENCE_SECONDS
 from mob_builder.corpora import SourceRef, get_corpus
 from mob_builder.errors import MobError, SkippedSource
-from mob_builder.process import Progress, SequenceRecord, VoxelSpec, process_sequence
+from mob_builder.process import Progress, process_sequence
+from mob_builder.record import SequenceRecord, VoxelSpec
 from mob_builder.splits import DEFAULT_TEST_FRACTION, sequence_id, split_of
 from mob_builder.store.writer import write_shard
 

@@ -9,10 +9,10 @@ from dataclasses import dataclass, field
 import zarr
 
 from mob_builder.errors import StoreError
-from mob_builder.features import FEATURE_LAYOUT_VERSION
+from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
-from mob_builder.windows import (
+from mob_builder.canonical.windows import (
     build_shard_windows,
     commit_windows,
     remove_leftover_groups,

@@ -27,7 +27,7 @@ from mob_builder.conventions import (
 )
 from mob_builder.errors import MobError, StoreError
 from mob_builder.manifest import MANIFEST_DIR, BuildManifest, load_build_manifest
-from mob_builder.process import VoxelSpec
+from mob_builder.record import VoxelSpec
 from mob_builder.splits import DEFAULT_TEST_FRACTION
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT
 from mob_builder.store.writer import CONVENTIONS, create_or_open_store

@@ -184,7 +184,7 @@ def test_range_checks_name_the_array_row_and_value(built, tmp_path):
 
 
 def test_windows_rotations_must_be_rotations(windowed, tmp_path):
-    from mob_builder.features import STATE_LAYOUT
+    from mob_builder.canonical.features import STATE_LAYOUT
 
     store, (_, _, last) = copy_of(windowed, tmp_path)
     assert validate_store(str(store), deep=False) == []

@@ -1,6 +1,6 @@
 """Cross-references in docstrings and comments point at things that exist.
 
-A reference such as :mod:`mob_builder.geometry` or :func:`~mob_builder.demo.planting.plant`
+A reference such as :mod:`mob_builder.canonical.geometry` or :func:`~mob_builder.demo.planting.plant`
 to one of the project's packages must name an importable module, or an attribute reachable
 from one, so a moved or renamed module cannot leave its old name behind in the prose.
 """

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mob_builder.canonical_occupancy import (
+from mob_builder.canonical.occupancy import (
     CELL_SIZE,
     CELLS,
     PackedVolumes,
@@ -16,7 +16,7 @@ from mob_builder.canonical_occupancy import (
     unpack_occupancy,
 )
 from mob_builder.corpora import get_corpus
-from mob_builder.features import (
+from mob_builder.canonical.features import (
     HISTORY_LAYOUT,
     STATE_LAYOUT,
     TARGET_LAYOUT,
@@ -30,13 +30,14 @@ from mob_builder.features import (
     run_features_np,
 )
 from mob_builder.mirror import mirror_record
-from mob_builder.process import VoxelSpec, process_sequence
+from mob_builder.process import process_sequence
+from mob_builder.record import VoxelSpec
 from mob_builder.rotations import (
     axis_angle_to_matrix,
     matrix_to_axis_angle,
     rotation_about_z,
 )
-from mob_builder.windows import sequence_windows
+from mob_builder.canonical.windows import sequence_windows
 from tests.factories import amass_npz
 
 
@@ -261,7 +262,7 @@ def test_sequence_windows_cover_every_step_of_every_phase(synthetic_record):
 
 
 def test_advancing_with_ground_truth_targets_reproduces_the_next_window(synthetic_record):
-    from mob_builder.features import advance, goal_targets
+    from mob_builder.canonical.features import advance, goal_targets
 
     record, _ = synthetic_record
     w = windows_of(record)

@@ -44,8 +44,8 @@ from hoi_controller.losses import (
     rotation_mask,
 )
 from hoi_controller.model import Normalizer
-from mob_builder.canonical_occupancy import PackedVolumes
-from mob_builder.features import (
+from mob_builder.canonical.occupancy import PackedVolumes
+from mob_builder.canonical.features import (
     STATE_LAYOUT,
     TARGET_LAYOUT,
     frame_to_world,

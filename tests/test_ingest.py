@@ -85,7 +85,7 @@ def test_ingest_refuses_a_different_unit_and_unknown_folders(tmp_path):
     out = tmp_path / "mob.zarr"
     ingest(root, out, workers=0, progress=False)
     from mob_builder.errors import MobError
-    from mob_builder.process import VoxelSpec
+    from mob_builder.record import VoxelSpec
 
     with pytest.raises(MobError, match="unit=0.04"):
         ingest(root, out, workers=0, progress=False, spec=VoxelSpec(unit=0.02))

@@ -10,7 +10,8 @@ from mob_builder.conventions import (
 )
 from mob_builder.corpora import get_corpus
 from mob_builder.mirror import mirror_joints, mirror_motion, mirror_poses, mirror_record
-from mob_builder.process import VoxelSpec, process_sequence
+from mob_builder.process import process_sequence
+from mob_builder.record import VoxelSpec
 from mob_builder.splits import split_of
 from mob_builder.store.reader import MobStore
 from mob_builder.voxelize import MotionVoxelizer

@@ -22,8 +22,8 @@ from hoi_controller.config import (
 from hoi_controller.field import shift_basis
 from hoi_controller.losses import reconstruction_terms
 from hoi_controller.model import Controller, Normalizer
-from mob_builder.canonical_occupancy import PackedVolumes
-from mob_builder.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.occupancy import PackedVolumes
+from mob_builder.canonical.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
 
 TINY = PRESETS["tiny"].model
 

@@ -10,7 +10,7 @@ from tests.factories import amass_npz
 from typer.testing import CliRunner
 from zarr.storage import LocalStore
 
-from mob_builder.process import VoxelSpec
+from mob_builder.record import VoxelSpec
 from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
 from mob_builder.store.writer import create_or_open_store

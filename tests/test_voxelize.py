@@ -6,7 +6,8 @@ import trimesh
 
 from mob_builder.corpora import get_corpus
 from mob_builder.grid import VolumeTooLarge, VoxelGrid
-from mob_builder.process import VoxelSpec, process_sequence
+from mob_builder.process import process_sequence
+from mob_builder.record import VoxelSpec
 from mob_builder.rotations import rotation_about_z
 from mob_builder.voxelize import MotionVoxelizer, subdivide_to_unit, voxelize_frames
 from tests.factories import amass_npz, box_mesh, winding_number

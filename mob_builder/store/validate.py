@@ -237,7 +237,7 @@ def check_frames(frames: Mapping[str, np.ndarray], where: str, frame_offset: np.
 
 def _rotation_6d_fields() -> dict[str, list[tuple[str, slice]]]:
     """Per windows array (x, h, y): (field, slice) of every 6D rotation field in its layout."""
-    from mob_builder.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+    from mob_builder.canonical.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
 
     def fields(layout, base: int = 0, prefix: str = "") -> list[tuple[str, slice]]:
         out = []
@@ -445,7 +445,7 @@ def read_windows(root, entry: dict) -> tuple[object | None, GroupRead]:
     problem says which); otherwise ``read`` holds the arrays of :data:`WINDOW_ARRAY_NAMES` and
     the per-shard statistics sums that could be read, and a problem for each that could not.
     """
-    from mob_builder.windows import ATTR_WINDOWS, FEATURE_WIDTHS, STATS_GROUP, windows_group
+    from mob_builder.canonical.windows import ATTR_WINDOWS, FEATURE_WIDTHS, STATS_GROUP, windows_group
 
     name = entry["name"]
     try:
@@ -468,7 +468,7 @@ def read_windows(root, entry: dict) -> tuple[object | None, GroupRead]:
 def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
     """Invariants of the windows group of every shard that the index says has one (the group its
     entry names), of the root statistics, and leftovers of interrupted windows runs (warnings)."""
-    from mob_builder.windows import ROOT_STATS_ATTR, leftover_groups, stats_group, windows_digest
+    from mob_builder.canonical.windows import ROOT_STATS_ATTR, leftover_groups, stats_group, windows_digest
 
     problems: list[Problem] = []
     with_windows = [e for e in store.index if "windows" in e]
@@ -505,9 +505,9 @@ def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
 
 
 def _check_windows(store: MobStore, entry: dict, deep: bool) -> list[Problem]:
-    from mob_builder.canonical_occupancy import PACKED_BYTES, PackedVolumes
-    from mob_builder.features import FEATURE_LAYOUT_VERSION
-    from mob_builder.windows import ATTR_WINDOWS, FEATURE_WIDTHS, sequence_windows, windows_group
+    from mob_builder.canonical.occupancy import PACKED_BYTES, PackedVolumes
+    from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
+    from mob_builder.canonical.windows import ATTR_WINDOWS, FEATURE_WIDTHS, sequence_windows, windows_group
 
     name = entry["name"]
     group, read = read_windows(store.root, entry)

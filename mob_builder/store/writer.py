@@ -14,7 +14,7 @@ import zarr
 from mob_builder import __version__
 from mob_builder.conventions import TARGET_FPS
 from mob_builder.errors import StoreError, StoreWriteError
-from mob_builder.process import SequenceRecord, VoxelSpec
+from mob_builder.record import SequenceRecord, VoxelSpec
 from mob_builder.store.lock import StoreLock, lock_file
 from mob_builder.store.schema import (
     ATTR_INDEX,

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mob_builder.features import world_from_canonical
+from mob_builder.canonical.features import world_from_canonical
 
 CELLS = 25
 CELL_SIZE = 0.08

@@ -34,7 +34,7 @@ import torch
 import zarr
 from zarr.core.sync import sync
 
-from mob_builder.canonical_occupancy import (
+from mob_builder.canonical.occupancy import (
     CELL_SIZE,
     CELLS,
     PACKED_BYTES,
@@ -43,7 +43,7 @@ from mob_builder.canonical_occupancy import (
     pack_occupancy,
 )
 from mob_builder.conventions import CONTROLLER_STRIDE
-from mob_builder.features import (
+from mob_builder.canonical.features import (
     FEATURE_LAYOUT_VERSION,
     HISTORY_LAYOUT,
     STATE_LAYOUT,

@@ -33,7 +33,7 @@ from mob_builder.conventions import (
     FOOT_JOINTS,
     GOAL_JOINTS,
 )
-from mob_builder.geometry import (
+from mob_builder.canonical.geometry import (
     axis_angle_to_matrix,
     matrix_to_rot6d,
     rot6d_to_matrix,
