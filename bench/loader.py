@@ -32,7 +32,7 @@ import zarr
 
 from hoi_controller import data
 from mob_builder.demo import write_demo_corpus
-from mob_builder.canonical.windows import windows_group
+from mob_builder.store.windows import windows_group
 from pipeline.ingest import ingest
 from pipeline.windows import build_windows
 

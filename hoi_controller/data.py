@@ -90,7 +90,7 @@ from mob_builder.store.schema import (
     SEQUENCE_GROUP,
     SHARDS_GROUP,
 )
-from mob_builder.canonical.windows import (
+from mob_builder.store.windows import (
     ATTR_WINDOWS,
     FEATURE_WIDTHS,
     ROOT_STATS_ATTR,
@@ -777,7 +777,7 @@ def load_stats(stores, storage_options: dict | None = None) -> dict[str, torch.T
     over the train windows of one store, or pooled over several (weighted by their train windows).
 
     Read from the root statistics group that ``mob-builder windows`` writes (``stats/``, or the
-    name the root attribute gives, see :func:`mob_builder.canonical.windows.stats_group`), as stored (constant
+    name the root attribute gives, see :func:`mob_builder.store.windows.stats_group`), as stored (constant
     features have std 0; :class:`hoi_controller.model.Normalizer` leaves those unscaled).
     """
     parts = []

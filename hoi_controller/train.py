@@ -56,6 +56,7 @@ from mob_builder.canonical.occupancy import canonical_occupancy, unpack_occupanc
 from mob_builder.errors import MobError, StoreError
 from mob_builder.canonical.features import (
     FEATURE_LAYOUT_VERSION,
+    check_layout_version,
     TARGET_LAYOUT,
     advance,
     goal_targets,
@@ -327,9 +328,8 @@ def load_checkpoint(path: Path) -> dict:
     missing = [key for key in CHECKPOINT_KEYS if key not in payload]
     if missing:
         raise TrainingInputError(f"{path}: not a complete hoi-train checkpoint (missing {', '.join(missing)})")
-    if payload.get("feature_layout_version") != FEATURE_LAYOUT_VERSION:
-        raise TrainingInputError(f"{path}: trained on feature layout v{payload.get('feature_layout_version')}, "
-                                 f"this code and its stores use v{FEATURE_LAYOUT_VERSION}; it cannot continue on them")
+    check_layout_version(payload.get("feature_layout_version"), f"{path}: a checkpoint", TrainingInputError,
+                         "; it cannot continue on this code's stores")
     return payload
 
 

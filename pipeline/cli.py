@@ -326,11 +326,10 @@ def render(
 def schema() -> None:
     """Print the store schema (arrays of a shard), the windows layout and the feature table (Markdown)."""
     from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION, feature_table
-    from mob_builder.store.schema import SCHEMA_VERSION, schema_table
-    from mob_builder.canonical.windows import windows_table
+    from mob_builder.store.schema import SCHEMA_VERSION, schema_table, windows_table
 
     typer.echo(f"### Shard arrays (schema v{SCHEMA_VERSION})\n\n{schema_table()}\n")
-    typer.echo(f"### Windows (`windows/` of each shard)\n\n{windows_table()}\n")
+    typer.echo(f"### Windows (`windows/` of each shard, `stats/` of the store)\n\n{windows_table()}\n")
     typer.echo(f"### Features (layout v{FEATURE_LAYOUT_VERSION})\n\n{feature_table()}")
 
 

@@ -6,15 +6,14 @@ import sys
 import time
 from dataclasses import dataclass, field
 
-import zarr
-
+from mob_builder.canonical.features import layout_version_problem
 from mob_builder.errors import StoreError
-from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
-from mob_builder.canonical.windows import (
+from mob_builder.store.windows import (
     build_shard_windows,
     commit_windows,
+    open_for_windows,
     remove_leftover_groups,
     stats_current,
     stats_group,
@@ -82,11 +81,11 @@ def _build_windows(store: str, workers: int, scheduler: str | None, soft_contact
             windows_group(entry)
     except StoreError as exc:
         raise StoreError(f"{store}: {exc}") from None
-    root = zarr.open_group(store, mode="r+", zarr_format=3)
+    root = open_for_windows(store)
     summary.removed = remove_leftover_groups(root)
     todo, replacing = [], set()
     for entry in reader.index:
-        done = entry.get("windows", {}).get("feature_layout_version") == FEATURE_LAYOUT_VERSION
+        done = layout_version_problem(entry.get("windows", {}).get("feature_layout_version"), "windows") is None
         if done and not force:
             summary.already += 1
         else:

@@ -9,7 +9,7 @@ import pytest
 import zarr
 from tests.factories import walk_store
 
-import mob_builder.canonical.windows as windows_module
+import mob_builder.store.windows as windows_module
 import pipeline.windows as pipeline_windows
 from hoi_controller.data import WindowDataset, load_stats
 from mob_builder.errors import StoreError

@@ -42,6 +42,22 @@ from mob_builder.canonical.geometry import (
 )
 
 FEATURE_LAYOUT_VERSION = 1
+
+
+def layout_version_problem(found: object, what: str) -> str | None:
+    """Why ``what`` (windows, statistics, a checkpoint), made with feature layout version ``found``,
+    cannot be used by this code, or None when ``found`` is :data:`FEATURE_LAYOUT_VERSION`."""
+    if found == FEATURE_LAYOUT_VERSION:
+        return None
+    return f"{what} of feature layout v{found}; this code uses v{FEATURE_LAYOUT_VERSION}"
+
+
+def check_layout_version(found: object, what: str, error: type[Exception] = ValueError, hint: str = "") -> None:
+    """Raise ``error`` (the caller's error type: StoreError, TrainingError...) with
+    :func:`layout_version_problem` and ``hint`` appended, when ``found`` is not this layout."""
+    problem = layout_version_problem(found, what)
+    if problem:
+        raise error(problem + hint)
 STEP_SECONDS = 1.0 / CONTROLLER_FPS
 #: Paper: a foot joint is in contact below 5 cm; the authors' code adds 0.5 up to 10 cm.
 CONTACT_HEIGHT = 0.05

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -29,6 +30,21 @@ def unpack_volume(bits: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     """Packed bytes -> ``[X, Y, Z]`` bool volume (inverse of ``np.packbits(volume.ravel())``)."""
     count = int(np.prod(shape))
     return np.unpackbits(np.asarray(bits, dtype=np.uint8), count=count).reshape(shape).astype(bool)
+
+
+def frame_rows(table: Mapping[str, np.ndarray], row: int) -> slice:
+    """Rows of sequence ``row`` in the shard's ``frame/*`` arrays, given its sequence columns
+    ``table`` (``frame_offset``, ``frame_count``): the one place that slices a sequence's frames
+    out of the concatenated arrays."""
+    start = int(table["frame_offset"][row])
+    return slice(start, start + int(table["frame_count"][row]))
+
+
+def volume_bytes(table: Mapping[str, np.ndarray], row: int) -> slice:
+    """Bytes of sequence ``row``'s packed volume in the shard's ``occupancy/bits``, given its
+    sequence columns ``table`` (``occ_offset``, ``occ_nbytes``)."""
+    start = int(table["occ_offset"][row])
+    return slice(start, start + int(table["occ_nbytes"][row]))
 
 
 @dataclass
@@ -110,18 +126,16 @@ class MobStore:
         table = self.sequence_table(shard)
         info = {c: table[c][row] for c in table}
         group = self.shard(shard)
-        lo = int(info["frame_offset"])
-        hi = lo + int(info["frame_count"])
+        rows = frame_rows(table, row)
         frames = group[FRAME_GROUP]
-        b0 = int(info["occ_offset"])
-        bits = group[f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"][b0:b0 + int(info["occ_nbytes"])]
+        bits = group[f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"][volume_bytes(table, row)]
         shape = tuple(int(v) for v in info["occ_shape"])
         grid = VoxelGrid(tuple(info["occ_origin"]), float(info["occ_unit"]), shape)
         return StoredSequence(
             row=info,
-            poses=np.asarray(frames["poses"][lo:hi]),
-            trans=np.asarray(frames["trans"][lo:hi]),
-            joints=np.asarray(frames["joints"][lo:hi]),
+            poses=np.asarray(frames["poses"][rows]),
+            trans=np.asarray(frames["trans"][rows]),
+            joints=np.asarray(frames["joints"][rows]),
             grid=grid,
             scene=unpack_volume(bits, shape),
         )

@@ -112,7 +112,7 @@ def repair_store(path: str, dry_run: bool = False, lock_timeout: float = DEFAULT
 
 
 def _apply(path: str, result: RepairResult) -> None:
-    from mob_builder.canonical.windows import ROOT_STATS_ATTR, stats_group, windows_group, write_store_stats
+    from mob_builder.store.windows import ROOT_STATS_ATTR, stats_group, windows_group, write_store_stats
 
     root = zarr.open_group(path, mode="r+", zarr_format=3)
     attrs = root.attrs.asdict()  # read again: what is committed now is what we rewrite

@@ -21,16 +21,22 @@ of every ``frame/*`` array, and bytes ``occ_offset[s] : occ_offset[s] + occ_nbyt
 volume of shape ``occ_shape[s]`` whose voxel ``(0, 0, 0)`` has its min corner at
 ``occ_origin[s]`` metres and whose voxels are ``occ_unit[s]`` metres wide. ``True`` = solid.
 
-This module is the single description of those arrays: the writer, the validator and the
-README table are all generated from :data:`SEQUENCE_COLUMNS` and :data:`FRAME_COLUMNS`.
+Training windows (``mob-builder windows``) add ``shards/<name>/windows/`` (one row per window,
+``W``, and per run, ``R``: one sequence at one 10 FPS phase offset, its windows contiguous in step
+order) with per-shard sums in ``windows/stats/``, and the root statistics group ``stats/``.
+
+This module is the single description of those arrays: the writers, the validator, the loader's
+checks and the README tables are all generated from :data:`SEQUENCE_COLUMNS`,
+:data:`FRAME_COLUMNS`, :func:`window_columns`, :data:`RUN_COLUMNS` and :func:`stats_columns`.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
-from mob_builder.conventions import TARGET_FPS
+from mob_builder.conventions import GOAL_JOINTS, TARGET_FPS
 
 SCHEMA_VERSION = 1
 SHARDS_GROUP = "shards"
@@ -45,10 +51,21 @@ ATTR_INDEX = "mob_index"
 ATTR_REPORT = "mob_build_report"
 ATTR_SHARD = "mob_shard"
 
+#: Default names of a shard's windows group and of the root statistics group (a rebuild writes
+#: ``<name>.<6 hex>`` beside them, see :mod:`mob_builder.store.windows`), and their attributes.
+WINDOWS_GROUP = "windows"
+STATS_GROUP = "stats"
+ATTR_WINDOWS = "mob_windows"
+ROOT_STATS_ATTR = "mob_window_stats"
+
 #: Frames per chunk of ``frame/*`` arrays (a 4096-frame chunk of poses is 2.5 MB raw).
 FRAME_CHUNK = 4096
 #: Bytes per chunk of ``occupancy/bits``.
 BITS_CHUNK = 1 << 20
+#: Rows per chunk of ``windows/*`` arrays (an 8192-window chunk of y is 9.3 MB raw).
+WINDOW_CHUNK = 8192
+#: Rows per chunk of ``sequence/*`` arrays.
+SEQUENCE_CHUNK = 1 << 16
 
 # Plausibility bounds of stored values, checked by ``mob-builder validate`` on every frame
 # (``validate.frame_problems``) and on every window. Checksums catch damaged bytes; these catch
@@ -120,14 +137,82 @@ FRAME_COLUMNS: tuple[Column, ...] = (
 
 SEQUENCE_NAMES = tuple(c.name for c in SEQUENCE_COLUMNS)
 
+#: The three feature vectors of a window (widths: :mod:`mob_builder.canonical.features`).
+FEATURES = ("x", "h", "y")
+
+
+@functools.cache
+def window_columns() -> tuple[Column, ...]:
+    """The per-window arrays of ``windows/``, leading dimension W; widths computed from the feature
+    layouts and the canonical grid. A function, not a constant, so that importing the schema (every
+    reader and writer does) does not import torch with :mod:`mob_builder.canonical`."""
+    from mob_builder.canonical.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+    from mob_builder.canonical.occupancy import CELLS, PACKED_BYTES
+
+    feature = ("window", "feature")
+    return (
+        Column("x", "float32", (STATE_LAYOUT.width,), feature, "", "pose state in the canonical frame of the step"),
+        Column("h", "float32", (HISTORY_LAYOUT.width,), feature, "", "history"),
+        Column("y", "float32", (TARGET_LAYOUT.width,), feature, "", "prediction target"),
+        Column("goal_world", "float32", (len(GOAL_JOINTS), 3), ("window", "goal_joint", "xyz"), "m",
+               "world positions of root, wrists, feet"),
+        Column("frame", "float32", (4,), ("window", "frame_param"), "m, rad",
+               "canonical frame: origin x, origin y (m), heading (rad), root height (m)"),
+        Column("occupancy", "uint8", (PACKED_BYTES,), ("window", "byte"), "bits",
+               f"canonical occupancy, {CELLS}^3 bits packed (numpy.packbits)"),
+        Column("sequence", "int32", (), ("window",), "", "row of the sequence in sequence/*"),
+        Column("frame_index", "int32", (), ("window",), "frames",
+               f"{TARGET_FPS:g} FPS frame of the step within its sequence"),
+        Column("phase", "int8", (), ("window",), "frames", "10 FPS phase offset 0, 1 or 2"),
+        Column("step", "int32", (), ("window",), "steps", "step number within its run"),
+        Column("mirrored", "bool", (), ("window",), "", "copied from the sequence"),
+        Column("split", "uint8", (), ("window",), "", "0 train, 1 test"),
+    )
+
+
+#: The per-run arrays of ``windows/``, leading dimension R.
+RUN_COLUMNS: tuple[Column, ...] = (
+    Column("run_sequence", "int32", (), ("run",), "", "sequence row of each run"),
+    Column("run_phase", "int8", (), ("run",), "frames", "phase of each run"),
+    Column("run_offset", "int64", (), ("run",), "windows", "first window of each run"),
+    Column("run_length", "int64", (), ("run",), "windows", "windows in each run"),
+)
+
+
+@functools.cache
+def stats_columns(root: bool = False) -> tuple[Column, ...]:
+    """Statistics arrays, one value per feature: a shard's ``windows/stats/`` (``root`` False: sums
+    and sums of squares over its train windows, float64) or the store's ``stats/`` (``root``: mean
+    and standard deviation over every train window, float32)."""
+    widths = {c.name: c.tail[0] for c in window_columns() if c.name in FEATURES}
+    kinds = (("mean", "mean"), ("std", "standard deviation")) if root else (("sum", "sum"), ("sumsq", "sum of squares"))
+    where = "every train window of the store" if root else "the shard's train windows"
+    return tuple(Column(f"{k}_{suffix}", "float32" if root else "float64", (widths[k],), ("feature",), "",
+                        f"{what} of {k} over {where}") for k in FEATURES for suffix, what in kinds)
+
+
+def _rows(group: str, columns: tuple[Column, ...], lead: str | None) -> list[str]:
+    """Table rows of ``columns`` under ``group``; ``lead`` names the leading dimension (None: the
+    shape is the tail alone)."""
+    rows = []
+    for c in columns:
+        dims = ([lead] if lead else []) + ["B" if t == -1 else str(t) for t in c.tail]
+        rows.append(f"| `{group}/{c.name}` | {c.dtype} | [{', '.join(dims)}] | {c.units} | {c.doc} |")
+    return rows
+
 
 def schema_table() -> str:
     """The arrays of schema v1 as a Markdown table (pasted into the README)."""
     rows = ["| array | dtype | shape | units | meaning |", "|---|---|---|---|---|"]
-    for group, columns, lead in ((SEQUENCE_GROUP, SEQUENCE_COLUMNS, "S"), (FRAME_GROUP, FRAME_COLUMNS, "N")):
-        for c in columns:
-            tail = ", ".join("B" if t == -1 else str(t) for t in c.tail)
-            shape = f"[{lead}{', ' + tail if tail else ''}]"
-            rows.append(f"| `{group}/{c.name}` | {c.dtype} | {shape} | {c.units} | {c.doc} |")
+    rows += _rows(SEQUENCE_GROUP, SEQUENCE_COLUMNS, "S") + _rows(FRAME_GROUP, FRAME_COLUMNS, "N")
     rows.append(f"| `{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}` | uint8 | [M] | bits | scene volumes, np.packbits of the C-order bool volume, concatenated |")
+    return "\n".join(rows)
+
+
+def windows_table() -> str:
+    """The arrays of the windows part (a shard's ``windows/`` and the root ``stats/``) as a
+    Markdown table (pasted into the README)."""
+    rows = ["| array | dtype | shape | units | meaning |", "|---|---|---|---|---|"]
+    rows += _rows(WINDOWS_GROUP, window_columns(), "W") + _rows(WINDOWS_GROUP, RUN_COLUMNS, "R")
+    rows += _rows(f"{WINDOWS_GROUP}/{STATS_GROUP}", stats_columns(), None) + _rows(STATS_GROUP, stats_columns(True), None)
     return "\n".join(rows)

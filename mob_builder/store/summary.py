@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.store.reader import MobStore
+from mob_builder.store.reader import MobStore, volume_bytes
 from mob_builder.store.schema import OCCUPANCY_BITS, OCCUPANCY_GROUP
 from mob_builder.store.validate import describe_error
 
@@ -50,9 +50,8 @@ def summarize(path: str) -> dict:
             stats["frames"] += int(table["frame_count"][i])
             stats["hours"] += int(table["frame_count"][i]) / float(table["fps"][i]) / 3600.0
             splits[str(table["split"][i])] += 1
-            off, size = int(table["occ_offset"][i]), int(table["occ_nbytes"][i])
             voxels = int(np.prod(table["occ_shape"][i]))
-            free = voxels - solid_voxels(bits[off:off + size])
+            free = voxels - solid_voxels(bits[volume_bytes(table, i)])
             free_m3.append(free * float(table["occ_unit"][i]) ** 3)
     report = store.report
     return {

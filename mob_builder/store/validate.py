@@ -20,9 +20,11 @@ import numpy as np
 
 from mob_builder.conventions import TARGET_FPS
 from mob_builder.errors import StoreError
-from mob_builder.store.reader import MobStore, unpack_volume
+from mob_builder.store.reader import MobStore, frame_rows, unpack_volume, volume_bytes
 from mob_builder.store.schema import (
     ATTR_SHARD,
+    ATTR_WINDOWS,
+    FEATURES,
     FRAME_COLUMNS,
     FRAME_GROUP,
     MAX_AXIS_ANGLE_RAD,
@@ -30,10 +32,15 @@ from mob_builder.store.schema import (
     MAX_TRANS_M,
     OCCUPANCY_BITS,
     OCCUPANCY_GROUP,
+    ROOT_STATS_ATTR,
     ROTATION_6D_TOLERANCE,
+    RUN_COLUMNS,
     SEQUENCE_COLUMNS,
     SEQUENCE_GROUP,
     SHARDS_GROUP,
+    STATS_GROUP,
+    stats_columns,
+    window_columns,
 )
 
 _SHA = re.compile(r"^[0-9a-f]{64}$")
@@ -417,10 +424,8 @@ def _check_shard(root, entry: dict, deep: bool, seen: _Seen) -> list[Problem]:
     if deep and "joints" in frames and bits is not None and not any(p.level == "error" for p in problems):
         for i in range(count):
             shape = tuple(int(v) for v in shapes[i])
-            off = int(table["occ_offset"][i])
-            scene = unpack_volume(bits[off:off + int(table["occ_nbytes"][i])], shape)
-            lo = int(table["frame_offset"][i])
-            joints = frames["joints"][lo:lo + int(frame_count[i])].reshape(-1, 3)
+            scene = unpack_volume(bits[volume_bytes(table, i)], shape)
+            joints = frames["joints"][frame_rows(table, i)].reshape(-1, 3)
             index = np.floor((joints - table["occ_origin"][i]) / table["occ_unit"][i]).astype(np.int64)
             inside = ((index >= 0) & (index < np.array(shape))).all(axis=1)
             free = np.zeros(len(index), dtype=bool)
@@ -433,19 +438,21 @@ def _check_shard(root, entry: dict, deep: bool, seen: _Seen) -> list[Problem]:
     return problems
 
 
-#: Arrays of a shard's windows part, read whole by :func:`validate_windows` (and ``repair``).
-WINDOW_ARRAY_NAMES = ("x", "h", "y", "goal_world", "frame", "occupancy", "sequence", "frame_index", "phase", "step",
-                      "mirrored", "split", "run_sequence", "run_phase", "run_offset", "run_length")
+def window_array_names() -> tuple[str, ...]:
+    """Arrays of a shard's windows part (the schema's window and run columns, then the shard's
+    statistics sums), read whole by :func:`validate_windows` (and ``repair``)."""
+    return (tuple(c.name for c in window_columns() + RUN_COLUMNS)
+            + tuple(f"{STATS_GROUP}/{c.name}" for c in stats_columns()))
 
 
 def read_windows(root, entry: dict) -> tuple[object | None, GroupRead]:
     """Open the windows group that index ``entry`` names and read its arrays; never raises.
 
     The group is None when the shard or its windows group is missing or does not open (the
-    problem says which); otherwise ``read`` holds the arrays of :data:`WINDOW_ARRAY_NAMES` and
-    the per-shard statistics sums that could be read, and a problem for each that could not.
+    problem says which); otherwise ``read`` holds the arrays of :func:`window_array_names` that
+    could be read, and a problem for each that could not.
     """
-    from mob_builder.canonical.windows import ATTR_WINDOWS, FEATURE_WIDTHS, STATS_GROUP, windows_group
+    from mob_builder.store.windows import windows_group
 
     name = entry["name"]
     try:
@@ -461,14 +468,13 @@ def read_windows(root, entry: dict) -> tuple[object | None, GroupRead]:
         every_chunk = bool(group.attrs.asdict().get(ATTR_WINDOWS, {}).get("all_chunks_stored"))
     except Exception as exc:
         return None, GroupRead(problems=[Problem("error", where, f"cannot open: {describe_error(exc)}")])
-    stats = [f"{STATS_GROUP}/{k}_{s}" for k in FEATURE_WIDTHS for s in ("sum", "sumsq")]
-    return group, read_arrays(group, WINDOW_ARRAY_NAMES + tuple(stats), where, require_all_chunks=every_chunk)
+    return group, read_arrays(group, window_array_names(), where, require_all_chunks=every_chunk)
 
 
 def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
     """Invariants of the windows group of every shard that the index says has one (the group its
     entry names), of the root statistics, and leftovers of interrupted windows runs (warnings)."""
-    from mob_builder.canonical.windows import ROOT_STATS_ATTR, leftover_groups, stats_group, windows_digest
+    from mob_builder.store.windows import leftover_groups, stats_group, windows_digest
 
     problems: list[Problem] = []
     with_windows = [e for e in store.index if "windows" in e]
@@ -505,9 +511,10 @@ def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
 
 
 def _check_windows(store: MobStore, entry: dict, deep: bool) -> list[Problem]:
-    from mob_builder.canonical.occupancy import PACKED_BYTES, PackedVolumes
-    from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
-    from mob_builder.canonical.windows import ATTR_WINDOWS, FEATURE_WIDTHS, sequence_windows, windows_group
+    from mob_builder.canonical.features import layout_version_problem
+    from mob_builder.canonical.occupancy import PackedVolumes
+    from mob_builder.canonical.windows import sequence_windows
+    from mob_builder.store.windows import windows_group
 
     name = entry["name"]
     group, read = read_windows(store.root, entry)
@@ -518,22 +525,22 @@ def _check_windows(store: MobStore, entry: dict, deep: bool) -> list[Problem]:
     meta = group.attrs.asdict().get(ATTR_WINDOWS, {})
     if not meta.get("complete"):
         problems.append(Problem("error", where, "windows were never marked complete"))
-    if meta.get("feature_layout_version") != FEATURE_LAYOUT_VERSION:
-        problems.append(Problem("warning", where, f"feature layout v{meta.get('feature_layout_version')}, this "
-                                f"builder writes v{FEATURE_LAYOUT_VERSION} (run mob-builder windows --force)"))
+    stale = layout_version_problem(meta.get("feature_layout_version"), "windows")
+    if stale:
+        problems.append(Problem("warning", where, f"{stale} (run mob-builder windows --force)"))
         return problems
     wg = read.values
     count = int(meta.get("windows", -1))
-    for key in ("x", "h", "y", "goal_world", "frame", "occupancy", "sequence", "frame_index", "phase", "step",
-                "mirrored", "split"):
-        if key in wg and wg[key].shape[0] != count:
-            problems.append(Problem("error", f"{where}/{key}", f"{wg[key].shape[0]} rows, expected {count}"))
+    for column in window_columns():
+        if column.name in wg and wg[column.name].shape[0] != count:
+            problems.append(Problem("error", f"{where}/{column.name}", f"{wg[column.name].shape[0]} rows, "
+                                    f"expected {count}"))
     if any(p.level == "error" for p in problems):
         return problems
-    widths = dict(FEATURE_WIDTHS, goal_world=None, frame=None, occupancy=PACKED_BYTES)
-    for key, width in widths.items():
-        if width is not None and wg[key].shape[1] != width:
-            problems.append(Problem("error", f"{where}/{key}", f"width {wg[key].shape[1]}, expected {width}"))
+    for column in window_columns():  # the widths the layouts and the grid fix
+        if column.name in FEATURES + ("occupancy",) and wg[column.name].shape[1] != column.tail[0]:
+            problems.append(Problem("error", f"{where}/{column.name}", f"width {wg[column.name].shape[1]}, "
+                                    f"expected {column.tail[0]}"))
     if any(p.level == "error" for p in problems):
         return problems
     problems += window_problems(wg, where)

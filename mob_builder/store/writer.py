@@ -29,6 +29,7 @@ from mob_builder.store.schema import (
     OCCUPANCY_BITS,
     OCCUPANCY_GROUP,
     SCHEMA_VERSION,
+    SEQUENCE_CHUNK,
     SEQUENCE_COLUMNS,
     SEQUENCE_GROUP,
     SHARDS_GROUP,
@@ -123,22 +124,38 @@ def create_or_open_store(path: str | Path, spec: VoxelSpec) -> zarr.Group:
     return root
 
 
-def _write_column(group: zarr.Group, column: Column, values: np.ndarray, chunk_rows: int) -> None:
+def write_array(group: zarr.Group, name: str, values: np.ndarray, dims: tuple[str, ...], chunk_rows: int,
+                dtype: str | None = None, units: str | None = None, doc: str | None = None) -> zarr.Array:
+    """Write ``values`` as array ``name`` of ``group``: every array of a store goes through here.
+
+    Chunks of ``chunk_rows`` rows (fewer for a short array, at least 1) and whole trailing
+    dimensions, all chunks in one shard file; checksummed :data:`COMPRESSOR`,
+    :data:`ARRAY_CONFIG`, dimension names ``dims``. ``dtype`` "str" (a schema column of text) is
+    one unsharded chunk of variable-length strings. ``units``/``doc`` become the ``units`` and
+    ``description`` attributes when given.
+    """
     rows = values.shape[0]
-    if column.dtype == "str":
-        array = group.create_array(column.name, shape=(rows,), dtype=str, chunks=(max(rows, 1),),
-                                   compressors=COMPRESSOR, dimension_names=column.dims, config=ARRAY_CONFIG)
-        if rows:
-            array[:] = values
+    if dtype == "str":
+        array = group.create_array(name, shape=(rows,), dtype=str, chunks=(max(rows, 1),), compressors=COMPRESSOR,
+                                   dimension_names=dims, config=ARRAY_CONFIG)
     else:
         chunks = (max(min(rows, chunk_rows), 1),) + values.shape[1:]
-        shard_rows = chunks[0] * max(1, math.ceil(rows / chunks[0]))
-        array = group.create_array(column.name, shape=values.shape, dtype=column.dtype, chunks=chunks,
-                                   shards=(shard_rows,) + values.shape[1:], compressors=COMPRESSOR,
-                                   dimension_names=column.dims, config=ARRAY_CONFIG)
-        if rows:
-            array[...] = values
-    array.attrs.update({"units": column.units, "description": column.doc})
+        shards = (chunks[0] * max(1, math.ceil(rows / chunks[0])),) + values.shape[1:]
+        array = group.create_array(name, shape=values.shape, dtype=dtype or values.dtype, chunks=chunks,
+                                   shards=shards, compressors=COMPRESSOR, dimension_names=dims, config=ARRAY_CONFIG)
+    if rows:
+        array[...] = values
+    if units is not None or doc is not None:
+        array.attrs.update({"units": units or "", "description": doc or ""})
+    return array
+
+
+def write_column(group: zarr.Group, column: Column, values: np.ndarray, chunk_rows: int,
+                 attrs: bool = True) -> zarr.Array:
+    """:func:`write_array` of a schema column: its name, dtype and dimension names, and (with
+    ``attrs``) its units and meaning as attributes."""
+    described = {"units": column.units, "doc": column.doc} if attrs else {}
+    return write_array(group, column.name, values, column.dims, chunk_rows, column.dtype, **described)
 
 
 def sequence_rows(records: Sequence[SequenceRecord]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
@@ -209,17 +226,13 @@ def _write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRe
     seq, frames, bits = sequence_rows(records)
     seq_group = group.create_group(SEQUENCE_GROUP)
     for column in SEQUENCE_COLUMNS:
-        _write_column(seq_group, column, seq[column.name], chunk_rows=1 << 16)
+        write_column(seq_group, column, seq[column.name], SEQUENCE_CHUNK)
     frame_group = group.create_group(FRAME_GROUP)
     for column in FRAME_COLUMNS:
-        _write_column(frame_group, column, frames[column.name], chunk_rows=FRAME_CHUNK)
+        write_column(frame_group, column, frames[column.name], FRAME_CHUNK)
     occ_group = group.create_group(OCCUPANCY_GROUP)
-    chunk = max(min(bits.size, BITS_CHUNK), 1)
-    occ = occ_group.create_array(OCCUPANCY_BITS, shape=bits.shape, dtype="uint8", chunks=(chunk,),
-                                 shards=(chunk * max(1, math.ceil(bits.size / chunk)),),
-                                 compressors=COMPRESSOR, dimension_names=("byte",), config=ARRAY_CONFIG)
-    occ[:] = bits
-    occ.attrs.update({"units": "bits", "description": "np.packbits of each C-order bool scene volume (True = solid)"})
+    write_array(occ_group, OCCUPANCY_BITS, bits, ("byte",), BITS_CHUNK, "uint8", units="bits",
+                doc="np.packbits of each C-order bool scene volume (True = solid)")
     entry = {
         "name": name,
         "sequences": len(records),
