@@ -106,7 +106,8 @@ def test_schema_table_widths_follow_the_layouts():
     table = windows_table()
     for name, width in (("x", STATE_LAYOUT.width), ("h", HISTORY_LAYOUT.width), ("y", TARGET_LAYOUT.width),
                         ("occupancy", -(-CELLS**3 // 8))):
-        assert f"| `windows/{name}` | " in table and f"[W, {width}]" in table.split(f"`windows/{name}`")[1].split("\n")[0]
+        row = table.split(f"| `windows/{name}` | ")[1].split("\n")[0]
+        assert f"[W, {width}]" in row
         assert f"| `windows/stats/{name}_sum` | float64 | [{width}] |" in table or name == "occupancy"
 
 

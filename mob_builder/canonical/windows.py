@@ -22,7 +22,8 @@ def sequence_windows(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarra
     """Windows of one sequence (30 FPS ``joints [T, 22, 3]``, ``poses [T, 52, 3]``), all phases.
 
     ``volume`` holds the sequence's scene as volume 0. Returns the per-window arrays of the
-    window columns of ``store.schema`` (without sequence, mirrored, split) plus ``runs`` ``[(phase, offset, length)]``.
+    window columns of ``store.schema`` (without sequence, mirrored, split) plus ``runs``
+    ``[(phase, offset, length)]``.
     """
     parts: dict[str, list] = {k: [] for k in ("x", "h", "y", "goal_world", "frame", "occupancy", "frame_index",
                                               "phase", "step")}

@@ -214,5 +214,6 @@ def windows_table() -> str:
     Markdown table (pasted into the README)."""
     rows = ["| array | dtype | shape | units | meaning |", "|---|---|---|---|---|"]
     rows += _rows(WINDOWS_GROUP, window_columns(), "W") + _rows(WINDOWS_GROUP, RUN_COLUMNS, "R")
-    rows += _rows(f"{WINDOWS_GROUP}/{STATS_GROUP}", stats_columns(), None) + _rows(STATS_GROUP, stats_columns(True), None)
+    rows += _rows(f"{WINDOWS_GROUP}/{STATS_GROUP}", stats_columns(), None)
+    rows += _rows(STATS_GROUP, stats_columns(root=True), None)
     return "\n".join(rows)
