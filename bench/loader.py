@@ -31,6 +31,7 @@ import torch.multiprocessing  # registers the shared-memory tensor reductions
 import zarr
 
 from hoi_controller import data
+from mob_builder.store.window_reader import ShardReader
 from mob_builder.demo import write_demo_corpus
 from mob_builder.canonical.windows import windows_group
 from pipeline.ingest import ingest
@@ -137,7 +138,7 @@ def phases(stores: list[str], args) -> tuple[dict, float, int]:
     totals: dict[str, float] = {"transfer": 0.0}
     ds = dataset(stores, args)
     batches = 0
-    with timed(data.ShardReader, "index", totals, "index"), timed(data.ShardReader, "load", totals, "read"), \
+    with timed(ShardReader, "index", totals, "index"), timed(ShardReader, "load", totals, "read"), \
             timed(data, "gather_examples", totals, "gather"):
         started = time.perf_counter()
         for batch in ds:
