@@ -10,6 +10,7 @@ block it reuses (:mod:`hoi_controller.data`) instead of a fresh allocation per b
 from __future__ import annotations
 
 import itertools
+import weakref
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -62,30 +63,61 @@ def _segments(keys: np.ndarray) -> list[tuple[int, int, int]]:
     return [(int(keys[a]), int(a), int(b)) for a, b in itertools.pairwise(bounds)]
 
 
-def _allocate(layout: Mapping[str, tuple[tuple[int, ...], np.dtype]]) -> tuple[dict[str, np.ndarray],
-                                                                               dict[str, torch.Tensor]]:
-    """Every array of ``layout`` (name -> shape, dtype) in one 64-byte-aligned byte buffer: numpy views
-    to fill and torch views of the buffer's single storage. A DataLoader worker then passes one
-    file descriptor per batch instead of one per tensor (about ten times less transfer overhead);
-    in a worker the buffer is allocated in shared memory, so sending it copies nothing."""
-    sizes = {name: int(np.prod(shape)) * np.dtype(dtype).itemsize for name, (shape, dtype) in layout.items()}
-    starts = np.cumsum([0] + [-(-n // 64) * 64 for n in sizes.values()])
-    storage = torch.empty(int(starts[-1]), dtype=torch.uint8)
-    if get_worker_info() is not None:
-        storage.share_memory_()
+def _offsets(layout: Layout) -> list[tuple[str, tuple[int, ...], np.dtype, int, int]]:
+    """``(name, shape, dtype, lo, hi)`` of every array of ``layout`` in one buffer, each starting on
+    an :data:`ALIGN`-byte boundary; the last ``hi`` rounded up is the buffer's size."""
+    out, lo = [], 0
+    for name, (shape, dtype) in layout.items():
+        hi = lo + int(np.prod(shape)) * np.dtype(dtype).itemsize
+        out.append((name, tuple(shape), np.dtype(dtype), lo, hi))
+        lo = -(-hi // ALIGN) * ALIGN
+    return out
+
+
+def layout_bytes(layout: Layout) -> int:
+    """Bytes of the buffer that holds every array of ``layout``."""
+    spans = _offsets(layout)
+    return -(-spans[-1][4] // ALIGN) * ALIGN if spans else 0
+
+
+def buffer_views(storage: torch.Tensor, layout: Layout) -> tuple[dict[str, np.ndarray], dict[str, torch.Tensor]]:
+    """numpy views (to fill) and torch views of every array of ``layout`` in the uint8 tensor
+    ``storage`` (at least :func:`layout_bytes` long)."""
     buffer = storage.numpy()
     arrays, tensors = {}, {}
-    for (name, (shape, dtype)), lo in zip(layout.items(), starts):
-        hi = int(lo) + sizes[name]
+    for name, shape, dtype, lo, hi in _offsets(layout):
         arrays[name] = buffer[lo:hi].view(dtype).reshape(shape)
-        tensors[name] = storage[lo:hi].view(TORCH_DTYPES[np.dtype(dtype)]).view(shape)
+        tensors[name] = storage[lo:hi].view(TORCH_DTYPES[dtype]).view(shape)
     return arrays, tensors
 
 
+def allocate_buffer(layout: Layout) -> tuple[dict[str, np.ndarray], dict[str, torch.Tensor]]:
+    """Every array of ``layout`` in one fresh byte buffer (:func:`buffer_views`). A DataLoader worker
+    then passes one file descriptor per batch instead of one per tensor (about ten times less
+    transfer overhead); in a worker the buffer is allocated in shared memory, so sending it
+    copies nothing (but each batch maps a new segment in both processes)."""
+    storage = torch.empty(layout_bytes(layout), dtype=torch.uint8)
+    if get_worker_info() is not None:
+        storage.share_memory_()
+    return buffer_views(storage, layout)
+
+
+def as_batch(tensors: dict[str, torch.Tensor]) -> dict:
+    """The batch (module table of :mod:`hoi_controller.data`) from a buffer's tensors: the volume
+    arrays become one :class:`PackedVolumes`."""
+    batch = dict(tensors)
+    batch["volumes"] = PackedVolumes(*(batch.pop(name) for name in VOLUME_FIELDS))
+    return batch
+
+
+VOLUME_FIELDS = ("volume_bits", "volume_offsets", "volume_shapes", "volume_origins", "volume_units")
+
+
 def gather_examples(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np.ndarray, local: np.ndarray,
-                    spec: ExampleSpec, rng: np.random.Generator) -> dict:
+                    spec: ExampleSpec, rng: np.random.Generator, allocate: Allocate = allocate_buffer) -> dict:
     """The batch (module table) of examples ``local[b]`` of shards ``keys[b]`` (``keys`` sorted):
-    one vectorised ``np.take`` per array and shard into a single buffer; goals and masks from ``rng``."""
+    one vectorised ``np.take`` per array and shard into a single buffer from ``allocate(layout)``;
+    goals and masks from ``rng``."""
     size, steps = keys.size, spec.rollout + 1
     segments = _segments(keys)
     start, run_end, sequence = (np.empty(size, np.int64) for _ in range(3))
@@ -104,7 +136,7 @@ def gather_examples(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np
     layout.update(mirrored=((size,), bool), volume_bits=((sum(v[1] for v in volumes),), np.uint8),
                   volume_offsets=((len(volumes),), np.int64), volume_shapes=((len(volumes), 3), np.int64),
                   volume_origins=((len(volumes), 3), np.float64), volume_units=((len(volumes),), np.float64))
-    out, batch = _allocate(layout)
+    out, tensors = allocate(layout)
     for key, a, b in segments:
         index, data = shards[key]
         for name in STEP_ARRAYS:
@@ -121,9 +153,7 @@ def gather_examples(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np
         out["volume_offsets"][v], out["volume_shapes"][v], out["volume_origins"][v], out["volume_units"][v] = (
             offset, shape, origin, unit)
         offset += count
-    fields = ("volume_bits", "volume_offsets", "volume_shapes", "volume_origins", "volume_units")
-    batch["volumes"] = PackedVolumes(*(batch.pop(name) for name in fields))
-    return batch
+    return as_batch(tensors)
 
 
 def _batch_volumes(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np.ndarray,
@@ -138,3 +168,96 @@ def _batch_volumes(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np.
         volumes.append((data.bits[lo:lo + count], count, data.volumes["occ_shape"][row],
                         data.volumes["occ_origin"][row], data.volumes["occ_unit"][row]))
     return volumes, inverse.reshape(-1)
+
+
+# -- reused shared-memory blocks (DataLoader workers -> main process) ------------------------------
+
+#: blocks per worker: the batches a worker may have queued (DataLoader prefetch_factor, 2), the one
+#: the training step holds, and one spare
+RING_SLOTS = 4
+
+
+class RingWriter:
+    """A DataLoader worker's ring of reusable shared-memory batch blocks (:meth:`allocate` for
+    :func:`gather_examples`, then :meth:`pack` for what crosses to the main process).
+
+    ``busy [slots]`` int32 in shared memory, made by the main process: 1 while the main process
+    may still read a block (set here before filling it), 0 once every tensor of the batch it
+    holds is gone (:class:`RingReader`). A block is filled only while its flag is 0, so a tensor
+    the training loop keeps is never overwritten. When every block is busy (the loop keeps
+    batches) the batch gets a fresh buffer, as :func:`allocate_buffer` does. A block is made on
+    first use, large enough for that batch plus a quarter (a later, larger batch makes it anew),
+    and sent to the main process once; later batches in it send only ``(slot, layout)``.
+    """
+
+    def __init__(self, busy: torch.Tensor) -> None:
+        self.busy = busy
+        self.blocks: list[torch.Tensor | None] = [None] * busy.numel()
+        self.sent = [False] * busy.numel()
+        self.next = 0
+        self.last: tuple[int, Layout] | None = None
+
+    def allocate(self, layout: Layout) -> tuple[dict[str, np.ndarray], dict[str, torch.Tensor]]:
+        slots = len(self.blocks)
+        free = [s % slots for s in range(self.next, self.next + slots) if int(self.busy[s % slots]) == 0]
+        if not free:
+            self.last = None
+            return allocate_buffer(layout)
+        slot, need = free[0], layout_bytes(layout)
+        if self.blocks[slot] is None or self.blocks[slot].numel() < need:
+            self.blocks[slot] = torch.empty(need + need // 4, dtype=torch.uint8).share_memory_()
+            self.sent[slot] = False
+        self.busy[slot] = 1
+        self.next, self.last = slot + 1, (slot, layout)
+        return buffer_views(self.blocks[slot], layout)
+
+    def pack(self, batch: dict) -> dict:
+        """What to send for ``batch``, the last one :meth:`allocate` laid out: its non-tensor items and
+        ``ring_block = (slot, layout, block or None)``; a batch in a fresh buffer goes as it is."""
+        if self.last is None:
+            return batch
+        (slot, layout), self.last = self.last, None
+        message = {k: v for k, v in batch.items() if not isinstance(v, (torch.Tensor, PackedVolumes))}
+        message["ring_block"] = (slot, layout, None if self.sent[slot] else self.blocks[slot])
+        self.sent[slot] = True
+        return message
+
+
+def _release(busy: torch.Tensor, worker: int, slot: int) -> None:
+    busy[worker, slot] = 0
+
+
+class RingReader:
+    """The main process's side of the workers' :class:`RingWriter` rings: ``busy [workers, slots]``
+    (shared memory, handed to the workers before they start) and the blocks received so far.
+
+    :meth:`unpack` turns a worker's message back into the batch, its tensors views of the
+    worker's block (no copy). The block is handed back (its flag cleared) when the last tensor
+    of that batch is garbage-collected: keeping any one tensor keeps its block, as keeping a
+    tensor of a freshly allocated batch keeps that batch's memory. ``counts``: batches that came
+    in a reused block, in a new block, or in a fresh buffer (the ring was full).
+    """
+
+    def __init__(self, workers: int, slots: int = RING_SLOTS) -> None:
+        self.busy = torch.zeros((workers, slots), dtype=torch.int32).share_memory_()
+        self.blocks: dict[tuple[int, int], np.ndarray] = {}
+        self.counts = {"reused": 0, "new": 0, "fresh": 0}
+
+    def unpack(self, message: dict) -> dict:
+        if "ring_block" not in message:
+            self.counts["fresh"] += 1
+            return message
+        batch = dict(message)
+        slot, layout, block = batch.pop("ring_block")
+        worker = int(batch["worker"])
+        if block is not None:
+            self.blocks[worker, slot] = block.numpy()
+        self.counts["new" if block is not None else "reused"] += 1
+        # a per-batch owner of the block's memory: every view below refers to it (numpy stops
+        # collapsing a view's base at an array over a foreign buffer), so it dies with the batch
+        owner = np.frombuffer(memoryview(self.blocks[worker, slot]), np.uint8)
+        weakref.finalize(owner, _release, self.busy, worker, slot)
+        tensors = {name: torch.from_numpy(owner[lo:hi].view(dtype).reshape(shape))
+                   for name, shape, dtype, lo, hi in _offsets(layout)}
+        batch.update(as_batch(tensors))
+        return batch

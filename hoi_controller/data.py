@@ -78,7 +78,7 @@ from mob_builder.canonical.windows import FEATURE_WIDTHS, windows_group
 from mob_builder.errors import StoreError
 from mob_builder.store.reader import MobStore
 from mob_builder.store.window_reader import ShardData, ShardIndex, ShardReader, ShardRef, read_window_stats
-from hoi_controller.batch import ExampleSpec, gather_examples
+from hoi_controller.batch import ExampleSpec, RingReader, RingWriter, allocate_buffer, gather_examples
 from hoi_controller.schedule import Schedule, assign_shards
 
 log = logging.getLogger(__name__)
@@ -95,8 +95,9 @@ class _WorkerEpoch:
     """One loader worker's epoch: its shards, schedule and in-memory arrays, from batch ``skip`` on."""
 
     def __init__(self, dataset: WindowDataset, refs: list[ShardRef], worker: int, global_worker: int,
-                 skip: int) -> None:
+                 skip: int, ring: RingWriter | None = None) -> None:
         self.ds, self.refs, self.worker, self.global_worker, self.skip = dataset, refs, worker, global_worker, skip
+        self.ring = ring
         self.reader = ShardReader(dataset.stores, dataset.storage_options)
         self.index: dict[int, ShardIndex] = {}
         self.data: dict[int, ShardData] = {}
@@ -161,9 +162,10 @@ class _WorkerEpoch:
             keys = self.schedule.shard_of(ids)
             rng = np.random.default_rng([self.ds.seed, self.ds.epoch, self.global_worker, batch_index, 1])
             parts = {int(k): (self.index[int(k)], self.data[int(k)]) for k in np.unique(keys)}
-            batch = gather_examples(parts, keys, ids - self.schedule.bases[keys], self.ds.spec, rng)
+            batch = gather_examples(parts, keys, ids - self.schedule.bases[keys], self.ds.spec, rng,
+                                    allocate=self.ring.allocate if self.ring else allocate_buffer)
             batch.update(worker=self.worker, batch_index=batch_index, skipped_shards=tuple(sorted(self.skipped)))
-            yield batch
+            yield self.ring.pack(batch) if self.ring else batch
             self._release()
             batch_index += 1
 
@@ -300,7 +302,9 @@ class WindowDataset(IterableDataset):
         global_worker = self.rank * num_workers + worker
         assigned = assign_shards(self.weights, self.world_size * num_workers, self.seed, self.epoch)[global_worker]
         refs = [self.shards[i] for i in assigned]
-        yield from _WorkerEpoch(self, refs, worker, global_worker, consumed[worker]).batches()
+        busy = getattr(self, "_ring_busy", None)  # set by a WindowLoader for the workers it starts
+        ring = RingWriter(busy[worker]) if busy is not None and get_worker_info() is not None else None
+        yield from _WorkerEpoch(self, refs, worker, global_worker, consumed[worker], ring).batches()
 
     def __iter__(self) -> Iterator[dict]:
         info = get_worker_info()
@@ -316,24 +320,42 @@ class WindowDataset(IterableDataset):
 
 class WindowLoader(DataLoader):
     """``DataLoader(dataset, batch_size=None, num_workers=N, **kwargs)`` that records which batches the
-    loop consumed, so that ``state_dict()`` / ``load_state_dict()`` resume exactly with N workers."""
+    loop consumed, so that ``state_dict()`` / ``load_state_dict()`` resume exactly with N workers.
 
-    def __init__(self, dataset: WindowDataset, num_workers: int = 0, **kwargs) -> None:
+    ``reuse_buffers`` (default True; off with ``pin_memory``, whose thread would copy the blocks):
+    each worker fills a small ring of shared-memory blocks (:class:`hoi_controller.batch.RingWriter`)
+    that it allocates once per epoch and reuses, and only ``(slot, layout)`` crosses to this
+    process, which maps the block once and hands it back when the last tensor of the batch is
+    garbage-collected. Rule: a batch's tensors stay valid as long as any of them is referenced
+    (keeping one keeps its whole block out of the ring; when a worker finds every block held, it
+    allocates a fresh buffer, so kept batches cost memory, never correctness); in-place writes to
+    a batch are seen by no one else. ``ring_counts``: batches of the last epoch by transport.
+    """
+
+    def __init__(self, dataset: WindowDataset, num_workers: int = 0, reuse_buffers: bool = True, **kwargs) -> None:
         if kwargs.get("persistent_workers") or kwargs.get("in_order") is False:
             raise ValueError("WindowLoader needs persistent_workers=False and in_order=True")
         super().__init__(dataset, batch_size=None, num_workers=num_workers, **kwargs)
+        self.reuse_buffers = reuse_buffers and not self.pin_memory
+        self.ring_counts: dict[str, int] = {}
 
     def __iter__(self) -> Iterator[dict]:
         if self.num_workers == 0:  # the dataset iterates in this process and keeps its own count
             yield from super().__iter__()
             return
         self.dataset._begin(self.num_workers)
+        ring = RingReader(self.num_workers) if self.reuse_buffers else None
+        self.dataset._ring_busy = ring.busy if ring else None  # the workers started below inherit it
         try:
-            for batch in super().__iter__():
+            for message in super().__iter__():
+                batch = ring.unpack(message) if ring else message
                 self.dataset._consume(batch)
                 yield batch
         except StoreError as exc:
             raise StoreError(_worker_message(exc)) from exc
+        finally:
+            self.dataset._ring_busy = None
+            self.ring_counts = dict(ring.counts) if ring else {}
         self.dataset.set_epoch(self.dataset.epoch + 1)
 
     def state_dict(self) -> dict:
