@@ -1,6 +1,6 @@
 """Training-loader throughput: the streaming ``WindowDataset`` vs naive per-example zarr reads, same run.
 
-Run: ``python bench/loader.py [--store S.zarr] [--repeat 8] [--workers 2] [--batch 256] [--rollout 4]``.
+Run: ``python bench/loader.py [--store S.zarr] [--repeat 8] [--workers 2] [--batch 256] [--rollout 4] [--pairs 2]``.
 Without ``--store`` it builds a store in a temp dir (``--keep DIR`` keeps it for reuse): the
 demo corpus (``--n 24`` files, seed 0) ingested with mirrored copies, then ``windows`` (about
 two minutes on 2 cores). The loader reads the store listed ``--repeat`` times (each listing is
@@ -8,7 +8,10 @@ its own store index, so an epoch holds ``repeat`` times the store's run-starts).
 
 Prints examples/s ("windows/s": one example = K + 1 steps plus goal and scene volume) of
 (a) the streaming loader, ``WindowLoader(dataset, num_workers=2)``, batch 256, K = 4, over a
-whole epoch (workers' start included), and (b) a naive baseline in the same run: random
+whole epoch (workers' start included), in A/B pairs in one process (``--pairs``, alternating):
+reused shared-memory blocks (the default) and the plain transport (``reuse_buffers=False``, a
+fresh shared-memory buffer per batch), best of each; what it ran on (CPU model, cores, load
+average at start, torch and numpy versions); and (b) a naive baseline in the same run: random
 examples, each read straight from zarr by per-example slicing of every array, stacked into
 batches; their ratio; and where the loader's time goes, measured in one process over one
 epoch (shard index and reads, shuffle schedule, gather) plus the worker -> main transfer
@@ -38,6 +41,23 @@ from pipeline.ingest import ingest
 from pipeline.windows import build_windows
 
 
+def rates(runs: list[dict]) -> str:
+    return ", ".join(f"{r['rate']:,.0f}" for r in runs)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown CPU"
+
+
 def build_store(folder: Path, n: int, workers: int) -> Path:
     """Demo corpus -> store with mirrored copies and windows under ``folder``; returns the store path."""
     store = folder / "bench_loader.zarr"
@@ -54,9 +74,9 @@ def dataset(stores: list[str], args) -> data.WindowDataset:
                               buffer_size=args.buffer, seed=0)
 
 
-def stream_rate(stores: list[str], args) -> dict:
+def stream_rate(stores: list[str], args, reuse_buffers: bool = True) -> dict:
     """Examples/s of WindowLoader over whole epochs (the last of ``--epochs`` reported, warm cache)."""
-    loader = data.WindowLoader(dataset(stores, args), num_workers=args.workers)
+    loader = data.WindowLoader(dataset(stores, args), num_workers=args.workers, reuse_buffers=reuse_buffers)
     for _ in range(args.epochs):
         cpu = os.times()
         started = time.perf_counter()
@@ -71,7 +91,7 @@ def stream_rate(stores: list[str], args) -> dict:
     workers = done.children_user + done.children_system - cpu.children_user - cpu.children_system
     main = done.user + done.system - cpu.user - cpu.system
     return {"examples": examples, "batches": batches, "seconds": seconds, "first": first, "rate": examples / seconds,
-            "steady": steady, "worker_ms": 1000 * workers / batches, "main_ms": 1000 * main / batches}
+            "steady": steady, "ring": loader.ring_counts, "worker_ms": 1000 * workers / batches, "main_ms": 1000 * main / batches}
 
 
 def naive_rate(store: str, args) -> dict:
@@ -163,6 +183,7 @@ def main() -> None:
     parser.add_argument("--buffer", type=int, default=20_000)
     parser.add_argument("--epochs", type=int, default=2)
     parser.add_argument("--baseline-examples", type=int, default=512)
+    parser.add_argument("--pairs", type=int, default=2, help="A/B pairs: plain transport, then reused blocks")
     args = parser.parse_args()
     temp = None
     if args.store:
@@ -174,9 +195,17 @@ def main() -> None:
         if not (store / "stats").exists():
             store = build_store(folder, args.n, args.workers)
     load = os.getloadavg()
+    print(f"ran on: {cpu_model()}, {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+          f"at start; torch {torch.__version__}, numpy {np.__version__}")
     try:
         stores = [str(store)] * args.repeat
-        stream = stream_rate(stores, args)
+        # A/B pairs in one process, alternating, so that load from elsewhere hits both alike
+        runs = {True: [], False: []}
+        for _ in range(args.pairs):
+            for reuse in (False, True):
+                runs[reuse].append(stream_rate(stores, args, reuse))
+        stream = max(runs[True], key=lambda r: r["rate"])
+        old = max(runs[False], key=lambda r: r["rate"])
         naive = naive_rate(str(store), args)
         times, wall, batches = phases(stores, args)
     finally:
@@ -190,9 +219,13 @@ def main() -> None:
     print(f"| streaming WindowDataset, WindowLoader {args.workers} workers, whole epoch | {stream['rate']:,.0f} | "
           f"epoch {args.epochs} of {args.epochs}: {stream['examples']:,} examples, {stream['batches']} batches in "
           f"{stream['seconds']:.2f} s, worker start and buffer fill included |")
-    print(f"| same, after the first batch | {stream['steady']:,.0f} | first batch after {stream['first']:.2f} s; "
+    print(f"| same, plain transport (reuse_buffers=False: a fresh shared-memory buffer per batch) | "
+          f"{old['rate']:,.0f} | same epoch; after the first batch {old['steady']:,.0f}; runs "
+          f"{rates(runs[False])} (reused blocks: {rates(runs[True])}) |")
+    print(f"| reused blocks, after the first batch | {stream['steady']:,.0f} | first batch after {stream['first']:.2f} s; "
           f"CPU per batch: workers {stream['worker_ms']:.1f} ms (all workers), main process "
-          f"{stream['main_ms']:.1f} ms |")
+          f"{stream['main_ms']:.1f} ms (plain: {old['worker_ms']:.1f}, {old['main_ms']:.1f}); batches by "
+          f"block: {stream['ring']} |")
     print(f"| naive: per-example zarr slicing | {naive['rate']:,.0f} | {naive['examples']} random examples in "
           f"{naive['seconds']:.2f} s, {naive['stacked']} of them stacked into batches of {args.batch} |")
     print(f"| ratio | {stream['rate'] / naive['rate']:,.0f}x | |")
@@ -204,8 +237,9 @@ def main() -> None:
               "read": "shard arrays: whole-array reads + zstd decompress (zarr)",
               "schedule": "shuffle buffer schedule + loop",
               "gather": "gather + collate: np.take of K+1 steps, goals, volumes into one buffer; tensor views",
-              "transfer": "worker -> main: pickle to shared memory + rebuild (a worker allocates its buffer in "
-                          "shared memory, so it skips this copy and pays the shared pages in gather)"}
+              "transfer": "worker -> main, plain transport only: pickle to shared memory + rebuild (a worker "
+                          "allocates its buffer in shared memory, so it skips this copy and pays the shared "
+                          "pages in gather; reused blocks send a slot number instead)"}
     total = sum(times.values())
     for key, label in labels.items():
         print(f"| {label} | {times[key]:.3f} | {1000 * times[key] / batches:.2f} | {100 * times[key] / total:.0f} % |")

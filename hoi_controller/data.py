@@ -31,8 +31,15 @@ key                   shape           meaning
 ``skipped_shards``    tuple[str]      ``"<store>/<shard>"`` of shards this worker skipped (unreadable, non-finite)
 ====================  ==============  ====================================================================
 
-All tensors of a batch are views of one byte buffer, so a DataLoader worker sends a batch as
-one shared-memory segment (keeping any one tensor keeps the whole batch's memory).
+All tensors of a batch are views of one byte buffer (:mod:`hoi_controller.batch`). Under a
+:class:`WindowLoader` each worker fills one of a few shared-memory blocks it reuses and only the
+block's slot crosses to the main process; keeping any one tensor keeps that whole block (the
+worker never writes into a block while a tensor of it is alive, and takes a fresh buffer when
+all its blocks are held). A plain DataLoader gets a fresh shared-memory buffer per batch.
+
+Where the rooms are: :mod:`mob_builder.store.window_reader` opens and checks the shards (the only
+zarr access), :mod:`hoi_controller.batch` assembles batches, :mod:`hoi_controller.schedule` deals
+shards and orders the shuffle buffer; this module streams, counts and resumes.
 
 The goal step is drawn uniformly from those of the ``1 .. goal_horizon`` steps after the last
 step (30 steps = 3 s) that the run has (the range is clipped to the run's last window, so no
