@@ -1,6 +1,10 @@
-"""WindowLoader's reused shared-memory blocks: only a slot crosses from a worker, kept batches stay intact."""
+"""The loader's seams: WindowLoader's reused shared-memory blocks (only a slot crosses from a worker,
+kept batches stay intact), reader threads that end with their reader, no zarr outside store/."""
 
+import ast
 import gc
+import threading
+from pathlib import Path
 
 import pytest
 import torch
@@ -72,3 +76,21 @@ def test_a_kept_tensor_holds_its_block(store):
     rest = [flat(b)["x"].sum() for b in it]  # drops every later batch
     assert len(rest) > 8
     assert torch.equal(x, snapshot[0]) and torch.equal(bits, snapshot[1])
+
+
+def test_reader_threads_end_with_the_epoch(store):
+    """The shard reader's threads belong to the reader: none are left once an epoch is read."""
+    assert list(dataset(store))
+    assert not [t.name for t in threading.enumerate() if t.name.startswith("mob-read")]
+
+
+def test_the_controller_opens_no_zarr():
+    """Only mob_builder/store/ opens zarr: no hoi_controller module imports zarr or dask."""
+    root = Path(__file__).resolve().parents[1] / "hoi_controller"
+    found = []
+    for path in sorted(root.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            found += [f"{path.name}: {n}" for n in names if n.split(".")[0] in ("zarr", "dask")]
+    assert found == []
