@@ -331,7 +331,7 @@ def test_store_without_windows_or_other_layout_version(store, tmp_path, caplog):
     with pytest.raises(StoreError, match="no training windows.*run mob-builder windows"):
         WindowDataset(path, skip_bad_shards=True)
     rewrite_index(path, lambda i, e: dict(e, windows={"windows": 1, "train_windows": 1, "feature_layout_version": 99}))
-    with pytest.raises(StoreError, match="feature layout version 99"):
+    with pytest.raises(StoreError, match=r"windows of feature layout v99; this code uses v1 \(run mob-builder windows --force"):
         WindowDataset(path, skip_bad_shards=True)
 
 
