@@ -97,16 +97,12 @@ class AistppAdapter(CorpusAdapter):
         scale = _scaling(require(data, "smpl_scaling", path), path)
         if poses.shape[0] != trans.shape[0]:
             raise SourceError(path, f"smpl_poses has {poses.shape[0]} frames but smpl_trans has {trans.shape[0]}")
-        seq = MotionSequence(
+        seq = self.sequence(
+            path, root,
             poses=from_flat_poses(poses, self.family, str(path)),
             trans=trans / scale,
             betas=np.zeros(NUM_BETAS),
             gender="male",
-            fps=FPS,
-            family=self.family,
-            source=self.relative(path, root),
-            corpus=self.name,
-            person=0,
             meta={"smpl_scaling": scale, "gender": "male: the SMPL model of the official fits (none stored)",
                   "betas": "zeros: the official fits keep betas at zero"},
         )

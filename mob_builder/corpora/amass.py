@@ -51,7 +51,6 @@ class AmassAdapter(CorpusAdapter):
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         arrays = read_npz(path, optional=KEYS)
-        source = self.relative(path, root)
         if "poses" not in arrays:
             if "betas" in arrays and "trans" not in arrays:
                 raise SkippedSource(path, "body-shape file (betas and gender only, no poses)")
@@ -64,15 +63,14 @@ class AmassAdapter(CorpusAdapter):
         surface = arrays.get("surface_model_type")
         if surface is not None and str(surface.item() if surface.shape == () else surface).startswith("smplx"):
             family = "smplx"
-        seq = MotionSequence(
+        seq = self.sequence(
+            path, root,
             poses=from_flat_poses(poses, family, str(path)),
             trans=arrays["trans"],
             betas=arrays.get("betas", np.zeros(0)),
             gender=arrays.get("gender"),
             fps=amass_frame_rate(arrays, path),
             family=family,
-            source=source,
-            corpus=self.name,
             meta={"source_fps": amass_frame_rate(arrays, path)},
         )
         return [seq]

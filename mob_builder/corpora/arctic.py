@@ -92,16 +92,12 @@ class ArcticAdapter(CorpusAdapter):
         subject = path.parent.name
         data_root = path.parents[2] if len(path.parents) > 2 else Path(root)  # arctic_data/data
         gender, gender_note = subject_gender(data_root, subject)
-        seq = MotionSequence(
+        seq = self.sequence(
+            path, root,
             poses=from_flat_poses(np.concatenate(arrays, axis=1), self.family, str(path)),  # 156: jaw, eyes dropped
             trans=trans,
             betas=np.zeros(NUM_BETAS),
             gender=gender,
-            fps=FPS,
-            family=self.family,
-            source=self.relative(path, root),
-            corpus=self.name,
-            person=0,
             meta={"subject": subject, "sequence": path.name[: -len(SUFFIX)], "gender": gender_note,
                   "betas": "zeros: ARCTIC's shape is the personalised meta/subject_vtemplates mesh",
                   "fps": "30 (inferred from the official viewer)", "up_axis": "z (assumed; checked upright)"},

@@ -11,8 +11,10 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import ClassVar
+
+import numpy as np
 
 from mob_builder.errors import MobError, SourceError
 from mob_builder.motion import MotionSequence
@@ -27,6 +29,12 @@ class CorpusAdapter:
     up_axis: the up axis of the released files ("z" or "y" or "camera").
     patterns: glob patterns (relative to the corpus root) of the source files.
     mirror: whether the paper mirror-augments this corpus (all but AMASS).
+    member_glob: for corpora that ship one file per frame (PROX-D, EgoBody, BEHAVE): the tail,
+        relative to a sequence folder, of the patterns that end in it. A file matching such a
+        pattern is a *member*, and the source is its folder (the part of the match before the
+        tail), read as one sequence; patterns without the tail still name file sources.
+    folder_extras: further files of a folder source, relative to it, whose bytes are part of it
+        (BEHAVE's ``info.json``): with the members they make up :meth:`source_files`.
     """
 
     name: ClassVar[str] = ""
@@ -37,6 +45,18 @@ class CorpusAdapter:
     mirror: ClassVar[bool] = True
     #: True for the paper's corpora (each has a manifest); False for generic format readers
     paper_corpus: ClassVar[bool] = True
+    member_glob: ClassVar[str] = ""
+    folder_extras: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.member_glob:
+            # a folder is found as the match minus a fixed number of trailing parts, so the tail
+            # may not hold "**" (its depth would vary) and some pattern must end in it
+            if "**" in cls.member_glob:
+                raise TypeError(f"{cls.__name__}.member_glob {cls.member_glob!r} must not hold '**'")
+            if not any(cls._member_depth(pattern) is not None for pattern in cls.patterns):
+                raise TypeError(f"{cls.__name__}: no pattern ends in member_glob {cls.member_glob!r}")
 
     def __init__(self, **options: object) -> None:
         if options:
@@ -47,12 +67,32 @@ class CorpusAdapter:
         return {}
 
     def discover(self, root: Path) -> list[Path]:
-        """Source files under ``root``, sorted, as absolute paths."""
+        """Sources under ``root``, sorted, as absolute paths: the files matching :attr:`patterns`,
+        and for patterns ending in :attr:`member_glob` the folders holding matching members."""
         root = Path(root)
         found = set()
         for pattern in self.patterns:
-            found.update(p for p in root.glob(pattern) if p.is_file())
+            depth = self._member_depth(pattern)
+            for match in root.glob(pattern):
+                if not match.is_file():
+                    continue
+                if depth is None:
+                    found.add(match)
+                elif self.is_source_folder(match.parents[depth]):
+                    found.add(match.parents[depth])
         return sorted(found)
+
+    @classmethod
+    def _member_depth(cls, pattern: str) -> int | None:
+        """For a pattern ``<folder>/<member_glob>``: how many parents up from a match its folder
+        is (``match.parents[depth]``); None for a pattern of file sources."""
+        if not cls.member_glob or not pattern.endswith("/" + cls.member_glob):
+            return None
+        return len(PurePosixPath(cls.member_glob).parts) - 1
+
+    def is_source_folder(self, folder: Path) -> bool:
+        """Whether a folder holding members is a source (adapters narrow what the glob allows)."""
+        return True
 
     def describe(self) -> dict:
         """Class-level facts (for ``mob-builder corpora`` and manifest cross-checks)."""
@@ -60,12 +100,18 @@ class CorpusAdapter:
                 "up_axis": self.up_axis, "mirror": self.mirror, "patterns": list(self.patterns)}
 
     def source_files(self, path: Path) -> list[Path]:
-        """Every file whose bytes make up source ``path``: the file itself, or for corpora that
-        ship one file per frame (PROX, EgoBody...) all files of the sequence folder."""
+        """Every file whose bytes make up source ``path``, sorted: the file itself; for a folder
+        its members and :attr:`folder_extras` (images, meshes beside them do not change the
+        motion), or every file below it where the adapter declares no :attr:`member_glob`."""
         path = Path(path)
         if path.is_file():
             return [path]
-        return sorted(p for p in path.rglob("*") if p.is_file())
+        if not self.member_glob:
+            return sorted(p for p in path.rglob("*") if p.is_file())
+        files = set()
+        for glob in (self.member_glob, *self.folder_extras):
+            files.update(p for p in path.glob(glob) if p.is_file())
+        return sorted(files)
 
     def source_sha256(self, path: Path) -> str:
         """Content hash of a source (resuming skips sources whose hash is already stored)."""
@@ -85,6 +131,24 @@ class CorpusAdapter:
         :class:`~mob_builder.errors.SkippedSource` for valid files that hold no motion.
         """
         raise NotImplementedError
+
+    def sequence(self, path: Path, root: Path, *, poses: np.ndarray, trans: np.ndarray, betas: np.ndarray,
+                 gender: object, fps: float | None = None, family: str | None = None, person: int = 0,
+                 meta: dict | None = None) -> MotionSequence:
+        """A :class:`~mob_builder.motion.MotionSequence` of source ``path`` with the provenance this
+        adapter knows: corpus name, source id (``path`` relative to ``root``), body family
+        (:attr:`family` unless the file decides, as AMASS's do) and frame rate (:attr:`native_fps`
+        unless the file stores one). The adapter passes what its format decides: ``poses``
+        ``[T, 52, 3]`` axis-angle, ``trans`` ``[T, 3]`` metres, ``betas`` ``[B]``, ``gender``, the
+        ``person`` index in a multi-person file and ``meta`` notes (``capture`` groups sources
+        for the split; without it a source is its own capture).
+        """
+        rate = self.native_fps if fps is None else fps
+        if rate is None:
+            raise TypeError(f"{type(self).__name__}: fps is stored per file, pass it to sequence()")
+        return MotionSequence(poses=poses, trans=trans, betas=betas, gender=gender, fps=rate,
+                              family=family or self.family, source=self.relative(path, root), corpus=self.name,
+                              person=person, meta={} if meta is None else meta)
 
     @staticmethod
     def relative(path: Path, root: Path) -> str:

@@ -54,7 +54,9 @@ from mob_builder.motion import MotionSequence, from_flat_poses
 
 FPS = 30.0
 NPZ_NAME = "smpl_fit_all.npz"
-PER_FRAME = "sequences/*/t*/person/fit02/person_fit.pkl"
+#: The fits of one per-frame ``sequences/<seq>`` folder (it also holds the RGB-D images).
+MEMBERS = "t*/person/fit02/person_fit.pkl"
+PER_FRAME = f"sequences/*/{MEMBERS}"
 FRAME_DIR = re.compile(r"^t(\d+\.\d+)$")
 #: A frame time further than this fraction of a step from the regular grid is an error.
 GRID_TOLERANCE = 0.3
@@ -92,23 +94,15 @@ class BehaveAdapter(CorpusAdapter):
     native_fps = FPS  # the 30 fps release; per-frame keyframes: from their folder times
     up_axis = "camera"
     patterns = (f"**/{NPZ_NAME}", PER_FRAME)
+    member_glob = MEMBERS
+    folder_extras = ("info.json",)  # the gender
     mirror = True
 
     def discover(self, root: Path) -> list[Path]:
         """30 fps npz files, plus ``sequences/<seq>`` folders of sequences no npz holds."""
-        root = Path(root)
-        npz = sorted(p for p in root.glob(self.patterns[0]) if p.is_file())
-        covered = {p.parent.name for p in npz}
-        folders = {p.parents[3] for p in root.glob(PER_FRAME) if p.is_file()}
-        return sorted(npz + [f for f in folders if f.name not in covered])
-
-    def source_files(self, path: Path) -> list[Path]:
-        """The fits and ``info.json`` only (a per-frame folder also holds the RGB-D images)."""
-        path = Path(path)
-        if path.is_file():
-            return [path]
-        files = [p for p in path.glob("t*/person/fit02/person_fit.pkl") if p.is_file()]
-        return sorted(files + [p for p in (path / "info.json",) if p.is_file()])
+        found = super().discover(root)
+        covered = {p.parent.name for p in found if p.name == NPZ_NAME}
+        return [p for p in found if p.name == NPZ_NAME or p.name not in covered]
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         path, root = Path(path), Path(root)
@@ -119,9 +113,8 @@ class BehaveAdapter(CorpusAdapter):
             poses, trans, betas, fps, meta = self._read_npz(path)
             seq_dir = path.parent
         gender, info_path = self._gender(seq_dir, root, path)
-        seq = MotionSequence(
-            poses=poses, trans=trans, betas=betas, gender=gender, fps=fps, family=self.family,
-            source=self.relative(path, root), corpus=self.name,
+        seq = self.sequence(
+            path, root, poses=poses, trans=trans, betas=betas, gender=gender, fps=fps,
             meta={"sequence": seq_dir.name, "info_json": self.relative(info_path, root), **meta},
         )
         seq = y_up_to_z_up(seq.rotate_world(OPENCV_TO_Y_UP))  # k1 camera (OpenCV) -> y-up -> z-up

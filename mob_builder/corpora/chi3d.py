@@ -84,7 +84,6 @@ class Chi3dAdapter(CorpusAdapter):
         for key, _ in ROTATIONS:
             require(data, key, path)
         betas_all = data.get("betas")
-        source = self.relative(path, root)
         out = []
         for person in range(persons):
             trans = frames_array(transl_all[person], path, f"transl[{person}]", 3)
@@ -103,15 +102,12 @@ class Chi3dAdapter(CorpusAdapter):
             if betas_all is not None:
                 frames = frames_array(_person(betas_all, person, path, "betas"), path, f"betas[{person}]")
                 betas = frames.reshape(-1) if frames.ndim == 1 else frames.reshape(frames.shape[0], -1)[0]
-            seq = MotionSequence(
+            seq = self.sequence(
+                path, root,
                 poses=from_flat_poses(np.concatenate(blocks, axis=1), self.family, str(path)),  # 156 wide
                 trans=trans,
                 betas=betas,
                 gender="neutral",
-                fps=FPS,
-                family=self.family,
-                source=source,
-                corpus=self.name,
                 person=person,
                 meta={"role": ROLES[person], "subject": path.parent.parent.name, "action": path.stem,
                       "persons_in_file": persons, "fps": "50 (unconfirmed)",

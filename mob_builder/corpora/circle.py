@@ -64,16 +64,13 @@ class CircleAdapter(CorpusAdapter):
         betas = frames_array(require(arrays, "betas", path), path, "betas").reshape(-1)
         fps = circle_frame_rate(arrays, path)
         flat = np.concatenate([poses[:, :66], poses[:, -90:]], axis=1)  # the renderer's slices
-        y_up = MotionSequence(
+        y_up = self.sequence(
+            path, root,
             poses=from_flat_poses(flat, self.family, str(path)),
             trans=trans,
             betas=betas,
             gender=require(arrays, "gender", path),
             fps=fps,
-            family=self.family,
-            source=self.relative(path, root),
-            corpus=self.name,
-            person=0,
             meta={"source_fps": fps, "pose_width": int(poses.shape[1])},
         )
         return [y_up_to_z_up(y_up)]

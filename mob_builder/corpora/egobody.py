@@ -65,6 +65,8 @@ FPS = 30.0
 MIN_UPRIGHT = 0.3
 ROLES = ("interactee", "camera_wearer")
 FOLDER = re.compile(r"^smplx_(interactee|camera_wearer)(?:_(train|val|test))?$")
+#: The fits of one person's ``body_idx_<i>`` folder.
+MEMBERS = "results/frame_*/000.pkl"
 INFO_COLUMNS = ("recording_name", "body_idx_0", "body_idx_1", "body_idx_fpv", "start_frame", "end_frame", "scene_name")
 
 
@@ -110,26 +112,14 @@ class EgobodyAdapter(CorpusAdapter):
     family = "smplx"
     native_fps = FPS
     up_axis = "camera"
-    patterns = ("smplx_interactee*/*/body_idx_*/results/frame_*/000.pkl",
-                "smplx_camera_wearer*/*/body_idx_*/results/frame_*/000.pkl")
+    # one source per person of a recording: its body_idx_<i> folder
+    patterns = (f"smplx_interactee*/*/body_idx_*/{MEMBERS}", f"smplx_camera_wearer*/*/body_idx_*/{MEMBERS}")
+    member_glob = MEMBERS
     mirror = True
 
-    def discover(self, root: Path) -> list[Path]:
-        """One source per person of a recording: its ``body_idx_<i>`` folder."""
-        root = Path(root)
-        found = set()
-        for pattern in self.patterns:
-            for pkl in root.glob(pattern):
-                folder = pkl.parents[2]
-                if pkl.is_file() and FOLDER.match(folder.parents[1].name):
-                    found.add(folder)
-        return sorted(found)
-
-    def source_files(self, path: Path) -> list[Path]:
-        path = Path(path)
-        if path.is_file():
-            return [path]
-        return sorted(p for p in path.glob("results/frame_*/000.pkl") if p.is_file())
+    def is_source_folder(self, folder: Path) -> bool:
+        """Only under ``smplx_<role>[_<split>]`` (the glob also lets ``smplx_interactee_old`` in)."""
+        return FOLDER.match(folder.parents[1].name) is not None
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         folder, root = Path(path), Path(root)
@@ -175,9 +165,8 @@ class EgobodyAdapter(CorpusAdapter):
         poses, trans, kept, report = assemble_frames(folder, end - start + 1, frames, FPS)
         shapes = np.stack([betas[k] for k in kept])
 
-        seq = MotionSequence(
-            poses=poses, trans=trans, betas=shapes.mean(axis=0), gender=gender, fps=FPS, family=self.family,
-            source=self.relative(folder, root), corpus=self.name, person=0,
+        seq = self.sequence(
+            folder, root, poses=poses, trans=trans, betas=shapes.mean(axis=0), gender=gender,
             meta={"capture": recording, "role": role, "body_idx": body_idx, "split": split or "", "scene": scene,
                   "first_frame": start + kept[0], "frames_nonfinite": nonfinite,
                   "hands": "relaxed (PCA coefficients not decoded)",

@@ -96,16 +96,12 @@ class Fit3dAdapter(CorpusAdapter):
         poses = np.concatenate([rotations[key] for key in ROTATION_KEYS], axis=1)  # [T, 52, 3]
         body_up = axis_angle_to_matrix(rotations["global_orient"][:, 0])[:, :, 1].mean(axis=0)
         fps = float(self.native_fps)
-        seq = MotionSequence(
+        seq = self.sequence(
+            path, root,
             poses=poses,
             trans=transl,
             betas=betas,
             gender="neutral",  # SMPLX_NEUTRAL (smplx_util.py); no gender stored
-            fps=fps,
-            family=self.family,
-            source=self.relative(path, root),
-            corpus=self.name,
-            person=0,
             meta={"source_fps": fps, "fps_assumed": True, "betas_spread": spread,
                   "body_up": [round(float(v), 4) for v in body_up]},
         )

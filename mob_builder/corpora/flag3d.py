@@ -95,16 +95,12 @@ class Flag3dAdapter(CorpusAdapter):
         flat = poses.copy()
         flat[:, :3] = orient
         fps = float(self.native_fps)
-        seq = MotionSequence(
+        seq = self.sequence(
+            path, root,
             poses=from_flat_poses(flat, self.family, str(path)),
             trans=transl,
             betas=betas,
             gender="neutral",  # not stored; mmhuman3d poses FLAG3D with the neutral SMPL
-            fps=fps,
-            family=self.family,
-            source=self.relative(path, root),
-            corpus=self.name,
-            person=0,
             meta={"source_fps": fps, "fps_assumed": True, "convention": "easymocap Rh/Th (inferred)",
                   "root_slot_max_angle": float(np.linalg.norm(poses[:, :3], axis=1).max())},
         )

@@ -66,7 +66,6 @@ class GrabAdapter(CorpusAdapter):
         path = Path(path)
         data = read_npz(path, required=("body",), optional=("gender", "sbj_id", "obj_name", "n_frames", "framerate"),
                         allow_objects=True, unwrap=True)  # GRAB's parse_npz; lhand, object, contact... unread
-        source = self.relative(path, root)
         body = require(data, "body", path)
         if not isinstance(body, dict):
             raise SourceError(path, f"'body' must be a pickled dict, got {type(body).__name__}")
@@ -103,10 +102,7 @@ class GrabAdapter(CorpusAdapter):
         meta.update({"betas": betas_note, "subject": subject, "source_fps": fps})
         if "obj_name" in data:
             meta["object"] = _text(data["obj_name"])
-        seq = MotionSequence(
-            poses=poses, trans=transl, betas=betas, gender=gender, fps=fps, family=self.family,
-            source=source, corpus=self.name, person=0, meta=meta,
-        )
+        seq = self.sequence(path, root, poses=poses, trans=transl, betas=betas, gender=gender, fps=fps, meta=meta)
         return [seq]
 
     @staticmethod

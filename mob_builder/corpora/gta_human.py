@@ -113,16 +113,13 @@ class GtaHumanAdapter(CorpusAdapter):
     def _sequence(self, path: Path, root: Path, flat: np.ndarray, family: str, transl: np.ndarray,
                   betas: np.ndarray, meta: dict) -> MotionSequence:
         fps = float(self.native_fps)
-        camera = MotionSequence(
+        camera = self.sequence(
+            path, root,
             poses=from_flat_poses(flat, family, str(path)),
             trans=transl,
             betas=betas,
             gender="neutral",  # the official loaders pose the neutral model (is_male kept in meta)
-            fps=fps,
             family=family,
-            source=self.relative(path, root),
-            corpus=self.name,
-            person=0,
             meta={"source_fps": fps, "fps_assumed": True, "frame": "opencv camera (gravity only approximately -z)",
                   **meta},
         )

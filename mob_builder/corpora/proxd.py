@@ -56,6 +56,8 @@ FEMALE_SUBJECTS = frozenset({162, 3452, 159, 3403})
 FPS = 30.0
 
 FRAME_NAME = re.compile(r"^s(\d+)_frame_(\d+)__")
+#: The fits of one recording folder ``PROXD/<rec>`` (its ``meshes/`` would not change the motion).
+MEMBERS = "results/*/000.pkl"
 
 
 @register_corpus
@@ -64,20 +66,9 @@ class ProxdAdapter(CorpusAdapter):
     family = "smplx"
     native_fps = FPS
     up_axis = "camera"
-    patterns = ("PROXD/*/results/*/000.pkl",)
+    patterns = (f"PROXD/*/{MEMBERS}",)  # one source per recording: its PROXD/<rec> folder
+    member_glob = MEMBERS
     mirror = True
-
-    def discover(self, root: Path) -> list[Path]:
-        """One source per recording: the ``PROXD/<rec>`` folder (frames are read together)."""
-        root = Path(root)
-        return sorted({p.parents[2] for p in root.glob(self.patterns[0]) if p.is_file()})
-
-    def source_files(self, path: Path) -> list[Path]:
-        """The fits only (``PROXD/<rec>/meshes`` would not change the motion)."""
-        path = Path(path)
-        if path.is_file():
-            return [path]
-        return sorted(p for p in path.glob("results/*/000.pkl") if p.is_file())
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         folder, root = Path(path), Path(root)
@@ -122,10 +113,9 @@ class ProxdAdapter(CorpusAdapter):
         poses, trans, kept, report = assemble_frames(folder, slots, frames, FPS)
         shapes = np.stack([betas[k] for k in kept])
 
-        seq = MotionSequence(
-            poses=poses, trans=trans, betas=shapes.mean(axis=0),
+        seq = self.sequence(
+            folder, root, poses=poses, trans=trans, betas=shapes.mean(axis=0),
             gender="female" if subject in FEMALE_SUBJECTS else "male",
-            fps=FPS, family=self.family, source=self.relative(folder, root), corpus=self.name,
             meta={"scene": scene, "subject": subject, "first_frame": first + kept[0],
                   "frames_nonfinite": nonfinite, "hands": "relaxed (PCA coefficients not decoded)",
                   "betas_std_max": float(shapes.std(axis=0).max()), **report},

@@ -69,8 +69,8 @@ class SampAdapter(CorpusAdapter):
             raise SourceError(path, f"pose_est_trans has {trans.shape[0]} frames but pose_est_fullposes has "
                                     f"{poses.shape[0]}")
         gender, gender_source = samp_gender(data)
-        return [MotionSequence(
-            poses=from_flat_poses(poses, self.family, str(path)), trans=trans, betas=betas, gender=gender,
-            fps=float(rate[0]), family=self.family, source=self.relative(path, root), corpus=self.name,
+        return [self.sequence(
+            path, root, poses=from_flat_poses(poses, self.family, str(path)), trans=trans, betas=betas,
+            gender=gender, fps=float(rate[0]),
             meta={"source_fps": float(rate[0]), "gender_source": gender_source},
         )]

@@ -97,8 +97,7 @@ class SmplxDictAdapter(CorpusAdapter):
         betas, _ = mean_betas(betas.reshape(-1) if betas.ndim <= 1 else betas, count, path)
         rate = next((number(data[k], path, k) for k in RATE_KEYS if k in data), self.fps)
         gender = data.get("gender")
-        seq = MotionSequence(poses=poses, trans=transl, betas=betas, gender=gender, fps=rate, family=self.family,
-                             source=self.relative(path, root), corpus=self.name,
-                             meta={"source_fps": rate, "up": self.up, "hands": hands,
-                                   "fps_stored": any(k in data for k in RATE_KEYS)})
+        seq = self.sequence(path, root, poses=poses, trans=transl, betas=betas, gender=gender, fps=rate,
+                            meta={"source_fps": rate, "up": self.up, "hands": hands,
+                                  "fps_stored": any(k in data for k in RATE_KEYS)})
         return [y_up_to_z_up(seq) if self.up == "y" else seq]
