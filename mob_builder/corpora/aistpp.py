@@ -56,7 +56,7 @@ def _ignored(list_file: str, mtime_ns: int) -> frozenset[str]:
         line = line.strip()
         if line and not line.startswith("#"):
             token = Path(line.split()[0]).name
-            names.add(_canonical(token[: -len(".pkl")] if token.endswith(".pkl") else token))
+            names.add(_canonical(token.removesuffix(".pkl")))
     return frozenset(names)
 
 

@@ -6,12 +6,14 @@ metres; see :mod:`mob_builder.conventions`.
 
 from __future__ import annotations
 
+import itertools
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from mob_builder.conventions import NUM_POSE_JOINTS
+from mob_builder.corpora.readers import load_pickle
 from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence
 from mob_builder.rotations import (
@@ -177,7 +179,7 @@ def assemble_frames(folder: Path | str, slots: int, frames: dict[int, tuple[np.n
         raise SourceError(folder, f"too many missing frames: only {len(valid)} of {slots} frames have a usable fit")
     max_fill = int(np.floor(max_fill_seconds * fps + 1e-9))
     runs, start = [], valid[0]
-    for a, b in zip(valid[:-1], valid[1:]):
+    for a, b in itertools.pairwise(valid):
         if b - a - 1 > max_fill:
             runs.append((start, a))
             start = b
@@ -193,7 +195,7 @@ def assemble_frames(folder: Path | str, slots: int, frames: dict[int, tuple[np.n
     for k in kept:
         poses[k - first], trans[k - first] = frames[k]
     filled = 0
-    for a, b in zip(kept[:-1], kept[1:]):
+    for a, b in itertools.pairwise(kept):
         if b - a > 1:
             quats = axis_angle_to_quat(np.stack([poses[a - first], poses[b - first]]))
             for k in range(a + 1, b):
@@ -213,3 +215,23 @@ def pca_hand_frame(root_orient: np.ndarray, body_pose: np.ndarray) -> np.ndarray
     pose[1:22] = body_pose.reshape(21, 3)
     pose[22:] = relaxed_hand_pose()
     return pose
+
+
+def read_pca_fit(pkl: Path, beta_keys: tuple[str, ...] = ("betas",)) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """One frame's SMPLify-X fit (PROX-D, EgoBody: a pickled dict of ``(1, n)`` arrays).
+
+    Returns ``(poses [52, 3]`` with relaxed PCA hands, ``transl [3]`` metres in the fit's camera
+    frame, ``betas [B])``, or None for a fit holding NaN/inf (the caller counts it as a gap). The
+    betas are read from the first of ``beta_keys`` present (the first is named when none is).
+    """
+    params = load_pickle(pkl)
+    if not isinstance(params, dict):
+        raise SourceError(pkl, f"expected a dict of SMPL-X parameters, got {type(params).__name__}")
+    beta_key = next((key for key in beta_keys if key in params), beta_keys[0])
+    orient = param_vector(params, "global_orient", 3, pkl)
+    body = param_vector(params, "body_pose", 63, pkl)
+    transl = param_vector(params, "transl", 3, pkl)
+    shape = frames_array(require(params, beta_key, pkl), pkl, beta_key).reshape(-1)
+    if not all(np.isfinite(v).all() for v in (orient, body, transl, shape)):
+        return None
+    return pca_hand_frame(orient, body), transl, shape

@@ -48,14 +48,12 @@ from mob_builder.corpora.base import CorpusAdapter, guarded_read, register_corpu
 from mob_builder.corpora.common import (
     assemble_frames,
     camera_to_world,
-    frames_array,
     median_up_z,
-    param_vector,
-    pca_hand_frame,
+    read_pca_fit,
     require,
     y_up_to_z_up,
 )
-from mob_builder.corpora.readers import load_pickle, read_transform
+from mob_builder.corpora.readers import read_transform
 from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence
 
@@ -150,18 +148,11 @@ class EgobodyAdapter(CorpusAdapter):
             pkl = folder / "results" / f"frame_{number:05d}" / "000.pkl"
             if not pkl.is_file():
                 continue  # missing fit: a gap
-            params = load_pickle(pkl)
-            if not isinstance(params, dict):
-                raise SourceError(pkl, f"expected a dict of SMPL-X parameters, got {type(params).__name__}")
-            orient = param_vector(params, "global_orient", 3, pkl)
-            body = param_vector(params, "body_pose", 63, pkl)
-            transl = param_vector(params, "transl", 3, pkl)
-            shape = frames_array(require(params, "betas", pkl), pkl, "betas").reshape(-1)
-            if not all(np.isfinite(v).all() for v in (orient, body, transl, shape)):
+            fit = read_pca_fit(pkl)
+            if fit is None:
                 nonfinite += 1
-                continue
-            frames[number - start] = (pca_hand_frame(orient, body), transl)
-            betas[number - start] = shape
+                continue  # a NaN/inf fit: handled as a gap
+            frames[number - start], betas[number - start] = fit[:2], fit[2]
         poses, trans, kept, report = assemble_frames(folder, end - start + 1, frames, FPS)
         shapes = np.stack([betas[k] for k in kept])
 

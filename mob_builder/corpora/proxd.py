@@ -39,15 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.corpora.base import CorpusAdapter, register_corpus
-from mob_builder.corpora.common import (
-    assemble_frames,
-    camera_to_world,
-    frames_array,
-    param_vector,
-    pca_hand_frame,
-    require,
-)
-from mob_builder.corpora.readers import load_pickle, read_transform
+from mob_builder.corpora.common import assemble_frames, camera_to_world, read_pca_fit
+from mob_builder.corpora.readers import read_transform
 from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence
 
@@ -97,19 +90,11 @@ class ProxdAdapter(CorpusAdapter):
             pkl = frame_dir / "000.pkl"
             if not pkl.is_file():
                 continue  # a missing fit: handled as a gap
-            params = load_pickle(pkl)
-            if not isinstance(params, dict):
-                raise SourceError(pkl, f"expected a dict of SMPL-X parameters, got {type(params).__name__}")
-            beta_key = "betas" if "betas" in params or "beta" not in params else "beta"
-            orient = param_vector(params, "global_orient", 3, pkl)
-            body = param_vector(params, "body_pose", 63, pkl)
-            transl = param_vector(params, "transl", 3, pkl)
-            shape = frames_array(require(params, beta_key, pkl), pkl, beta_key).reshape(-1)
-            if not all(np.isfinite(v).all() for v in (orient, body, transl, shape)):
+            fit = read_pca_fit(pkl, beta_keys=("betas", "beta"))  # either name is read
+            if fit is None:
                 nonfinite += 1
                 continue  # a NaN/inf fit: handled as a gap
-            frames[number - first] = (pca_hand_frame(orient, body), transl)
-            betas[number - first] = shape
+            frames[number - first], betas[number - first] = fit[:2], fit[2]
         poses, trans, kept, report = assemble_frames(folder, slots, frames, FPS)
         shapes = np.stack([betas[k] for k in kept])
 
