@@ -48,14 +48,12 @@ from mob_builder.corpora.base import CorpusAdapter, guarded_read, register_corpu
 from mob_builder.corpora.common import (
     assemble_frames,
     camera_to_world,
-    frames_array,
     median_up_z,
-    param_vector,
-    pca_hand_frame,
+    read_pca_fit,
     require,
     y_up_to_z_up,
 )
-from mob_builder.corpora.readers import load_pickle, read_transform
+from mob_builder.corpora.readers import read_transform
 from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence
 
@@ -65,6 +63,8 @@ FPS = 30.0
 MIN_UPRIGHT = 0.3
 ROLES = ("interactee", "camera_wearer")
 FOLDER = re.compile(r"^smplx_(interactee|camera_wearer)(?:_(train|val|test))?$")
+#: The fits of one person's ``body_idx_<i>`` folder.
+MEMBERS = "results/frame_*/000.pkl"
 INFO_COLUMNS = ("recording_name", "body_idx_0", "body_idx_1", "body_idx_fpv", "start_frame", "end_frame", "scene_name")
 
 
@@ -110,26 +110,14 @@ class EgobodyAdapter(CorpusAdapter):
     family = "smplx"
     native_fps = FPS
     up_axis = "camera"
-    patterns = ("smplx_interactee*/*/body_idx_*/results/frame_*/000.pkl",
-                "smplx_camera_wearer*/*/body_idx_*/results/frame_*/000.pkl")
+    # one source per person of a recording: its body_idx_<i> folder
+    patterns = (f"smplx_interactee*/*/body_idx_*/{MEMBERS}", f"smplx_camera_wearer*/*/body_idx_*/{MEMBERS}")
+    member_glob = MEMBERS
     mirror = True
 
-    def discover(self, root: Path) -> list[Path]:
-        """One source per person of a recording: its ``body_idx_<i>`` folder."""
-        root = Path(root)
-        found = set()
-        for pattern in self.patterns:
-            for pkl in root.glob(pattern):
-                folder = pkl.parents[2]
-                if pkl.is_file() and FOLDER.match(folder.parents[1].name):
-                    found.add(folder)
-        return sorted(found)
-
-    def source_files(self, path: Path) -> list[Path]:
-        path = Path(path)
-        if path.is_file():
-            return [path]
-        return sorted(p for p in path.glob("results/frame_*/000.pkl") if p.is_file())
+    def is_source_folder(self, folder: Path) -> bool:
+        """Only under ``smplx_<role>[_<split>]`` (the glob also lets ``smplx_interactee_old`` in)."""
+        return FOLDER.match(folder.parents[1].name) is not None
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         folder, root = Path(path), Path(root)
@@ -160,24 +148,16 @@ class EgobodyAdapter(CorpusAdapter):
             pkl = folder / "results" / f"frame_{number:05d}" / "000.pkl"
             if not pkl.is_file():
                 continue  # missing fit: a gap
-            params = load_pickle(pkl)
-            if not isinstance(params, dict):
-                raise SourceError(pkl, f"expected a dict of SMPL-X parameters, got {type(params).__name__}")
-            orient = param_vector(params, "global_orient", 3, pkl)
-            body = param_vector(params, "body_pose", 63, pkl)
-            transl = param_vector(params, "transl", 3, pkl)
-            shape = frames_array(require(params, "betas", pkl), pkl, "betas").reshape(-1)
-            if not all(np.isfinite(v).all() for v in (orient, body, transl, shape)):
+            fit = read_pca_fit(pkl)
+            if fit is None:
                 nonfinite += 1
-                continue
-            frames[number - start] = (pca_hand_frame(orient, body), transl)
-            betas[number - start] = shape
+                continue  # a NaN/inf fit: handled as a gap
+            frames[number - start], betas[number - start] = fit[:2], fit[2]
         poses, trans, kept, report = assemble_frames(folder, end - start + 1, frames, FPS)
         shapes = np.stack([betas[k] for k in kept])
 
-        seq = MotionSequence(
-            poses=poses, trans=trans, betas=shapes.mean(axis=0), gender=gender, fps=FPS, family=self.family,
-            source=self.relative(folder, root), corpus=self.name, person=0,
+        seq = self.sequence(
+            folder, root, poses=poses, trans=trans, betas=shapes.mean(axis=0), gender=gender,
             meta={"capture": recording, "role": role, "body_idx": body_idx, "split": split or "", "scene": scene,
                   "first_frame": start + kept[0], "frames_nonfinite": nonfinite,
                   "hands": "relaxed (PCA coefficients not decoded)",

@@ -39,15 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.corpora.base import CorpusAdapter, register_corpus
-from mob_builder.corpora.common import (
-    assemble_frames,
-    camera_to_world,
-    frames_array,
-    param_vector,
-    pca_hand_frame,
-    require,
-)
-from mob_builder.corpora.readers import load_pickle, read_transform
+from mob_builder.corpora.common import assemble_frames, camera_to_world, read_pca_fit
+from mob_builder.corpora.readers import read_transform
 from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence
 
@@ -56,6 +49,8 @@ FEMALE_SUBJECTS = frozenset({162, 3452, 159, 3403})
 FPS = 30.0
 
 FRAME_NAME = re.compile(r"^s(\d+)_frame_(\d+)__")
+#: The fits of one recording folder ``PROXD/<rec>`` (its ``meshes/`` would not change the motion).
+MEMBERS = "results/*/000.pkl"
 
 
 @register_corpus
@@ -64,20 +59,9 @@ class ProxdAdapter(CorpusAdapter):
     family = "smplx"
     native_fps = FPS
     up_axis = "camera"
-    patterns = ("PROXD/*/results/*/000.pkl",)
+    patterns = (f"PROXD/*/{MEMBERS}",)  # one source per recording: its PROXD/<rec> folder
+    member_glob = MEMBERS
     mirror = True
-
-    def discover(self, root: Path) -> list[Path]:
-        """One source per recording: the ``PROXD/<rec>`` folder (frames are read together)."""
-        root = Path(root)
-        return sorted({p.parents[2] for p in root.glob(self.patterns[0]) if p.is_file()})
-
-    def source_files(self, path: Path) -> list[Path]:
-        """The fits only (``PROXD/<rec>/meshes`` would not change the motion)."""
-        path = Path(path)
-        if path.is_file():
-            return [path]
-        return sorted(p for p in path.glob("results/*/000.pkl") if p.is_file())
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         folder, root = Path(path), Path(root)
@@ -106,26 +90,17 @@ class ProxdAdapter(CorpusAdapter):
             pkl = frame_dir / "000.pkl"
             if not pkl.is_file():
                 continue  # a missing fit: handled as a gap
-            params = load_pickle(pkl)
-            if not isinstance(params, dict):
-                raise SourceError(pkl, f"expected a dict of SMPL-X parameters, got {type(params).__name__}")
-            beta_key = "betas" if "betas" in params or "beta" not in params else "beta"
-            orient = param_vector(params, "global_orient", 3, pkl)
-            body = param_vector(params, "body_pose", 63, pkl)
-            transl = param_vector(params, "transl", 3, pkl)
-            shape = frames_array(require(params, beta_key, pkl), pkl, beta_key).reshape(-1)
-            if not all(np.isfinite(v).all() for v in (orient, body, transl, shape)):
+            fit = read_pca_fit(pkl, beta_keys=("betas", "beta"))  # either name is read
+            if fit is None:
                 nonfinite += 1
                 continue  # a NaN/inf fit: handled as a gap
-            frames[number - first] = (pca_hand_frame(orient, body), transl)
-            betas[number - first] = shape
+            frames[number - first], betas[number - first] = fit[:2], fit[2]
         poses, trans, kept, report = assemble_frames(folder, slots, frames, FPS)
         shapes = np.stack([betas[k] for k in kept])
 
-        seq = MotionSequence(
-            poses=poses, trans=trans, betas=shapes.mean(axis=0),
+        seq = self.sequence(
+            folder, root, poses=poses, trans=trans, betas=shapes.mean(axis=0),
             gender="female" if subject in FEMALE_SUBJECTS else "male",
-            fps=FPS, family=self.family, source=self.relative(folder, root), corpus=self.name,
             meta={"scene": scene, "subject": subject, "first_frame": first + kept[0],
                   "frames_nonfinite": nonfinite, "hands": "relaxed (PCA coefficients not decoded)",
                   "betas_std_max": float(shapes.std(axis=0).max()), **report},
