@@ -204,19 +204,45 @@ class StickBody:
         return PosedFrames(vertices=vertices.astype(np.float32), joints=joints.astype(np.float32))
 
 
-def walk_store(tmp_path_factory, count: int, num_frames: int, walk=lambda i: 1.0 + 0.2 * i, **ingest_options):
-    """A store of ``count`` AMASS-format walks (30 fps) with training windows, built in-process.
+def walk_corpus(root: Path, count: int, num_frames: int, walk=lambda i: 1.0 + 0.2 * i,
+                fps=30.0) -> Path:
+    """Write ``count`` AMASS-format walks under ``root`` (``S{i}/walk_{i}_poses.npz``) and return it.
+
+    ``num_frames`` is the length at 30 fps; a walk recorded at ``fps`` (one rate for all, or one
+    per walk) has ``round(num_frames * fps / 30)`` source frames, so every walk lasts
+    ``num_frames / 30`` s whatever its rate. The rate key alternates between AMASS's two
+    spellings (``mocap_frame_rate`` on even walks, ``mocap_framerate`` on odd ones).
+    """
+    rates = [float(fps)] * count if np.isscalar(fps) else [float(f) for f in fps]
+    assert len(rates) == count, (rates, count)
+    for i, rate in enumerate(rates):
+        amass_npz(root / f"S{i}" / f"walk_{i}_poses.npz", num_frames=int(round(num_frames * rate / 30.0)), fps=rate,
+                  seed=i, walk=walk(i), rate_key="mocap_framerate" if i % 2 else "mocap_frame_rate")
+    return root
+
+
+def walk_store(tmp_path_factory, count: int, num_frames: int, walk=lambda i: 1.0 + 0.2 * i, fps=30.0,
+               windows: bool = True, **ingest_options):
+    """A store of ``count`` AMASS-format walks (see :func:`walk_corpus`) built in-process, with
+    training windows and statistics unless ``windows`` is False.
 
     ``ingest_options`` go to :func:`pipeline.ingest.ingest` (``mirror``, ``shard_size``, ...).
+    Tests share the session-scoped stores of ``tests/conftest.py``; build one here only for a
+    shape none of them has.
     """
+    root = walk_corpus(tmp_path_factory.mktemp("corpus") / "amass", count, num_frames, walk, fps)
+    out = tmp_path_factory.mktemp("store") / "mob.zarr"
+    build_store(root, out, count, windows=windows, **ingest_options)
+    return out
+
+
+def build_store(corpus: Path, out: Path, count: int, windows: bool = True, **ingest_options) -> Path:
+    """Ingest ``corpus`` (``count`` files, all expected to succeed) into ``out``; windows unless told not."""
     from pipeline.ingest import ingest
     from pipeline.windows import build_windows
 
-    root = tmp_path_factory.mktemp("corpus") / "amass"
-    for i in range(count):
-        amass_npz(root / f"S{i}" / f"walk_{i}_poses.npz", num_frames=num_frames, fps=30.0, seed=i, walk=walk(i))
-    out = tmp_path_factory.mktemp("store") / "mob.zarr"
-    summary = ingest(root, out, workers=0, progress=False, **ingest_options)
+    summary = ingest(corpus, out, workers=0, progress=False, **ingest_options)
     assert summary.ingested_files == count and not summary.failed, summary.failed
-    build_windows(str(out), workers=0, progress=False)
+    if windows:
+        build_windows(str(out), workers=0, progress=False)
     return out

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from tests.factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.store.reader import MobStore
@@ -19,25 +18,15 @@ from pipeline.ingest import ingest
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    """A three-shard store (one 30-frame walk per shard, no windows) and its corpus folder."""
-    corpus = tmp_path_factory.mktemp("corpus") / "amass"
-    for i in range(3):
-        amass_npz(corpus / f"S{i}" / f"walk_{i}_poses.npz", num_frames=30, fps=30.0, seed=i, walk=0.3)
-    out = tmp_path_factory.mktemp("store") / "mob.zarr"
-    summary = ingest(corpus, out, workers=0, progress=False, shard_size=1)
-    assert summary.ingested_files == 3 and not summary.failed
-    return corpus, out
+def built(walk_corpus, bare_store):
+    """A three-shard store (one walk per shard, no windows) and its corpus folder (conftest's)."""
+    return walk_corpus, bare_store
 
 
 @pytest.fixture(scope="module")
-def windowed(built, tmp_path_factory):
-    from pipeline.windows import build_windows
-
-    out = tmp_path_factory.mktemp("windowed") / "mob.zarr"
-    shutil.copytree(built[1], out)
-    build_windows(str(out), workers=0, progress=False)
-    return out
+def windowed(walk_store):
+    """The same store with windows and statistics."""
+    return walk_store
 
 
 def copy_of(src: Path, tmp_path: Path) -> tuple[Path, list[str]]:
@@ -143,11 +132,13 @@ def test_damage_is_one_problem_naming_shard_and_array_and_validation_goes_on(req
 @pytest.mark.parametrize("how", ["truncate", "delete_shard"])
 def test_info_reports_unreadable_shards_and_summarises_the_rest(built, tmp_path, how):
     store, (bad, *_) = copy_of(built[1], tmp_path)
+    table = MobStore(str(store)).table
+    rest = int(table["frame_count"][table["shard"] != bad].sum())  # the frames of the two readable shards
     damage(store, bad, how, array="sequence/frame_count")
     result = run_cli("info", store)
     assert result.exit_code == 0, result.output
     assert f"UNREADABLE shard {bad}" in result.output
-    assert "2 sequences, 60 frames" in result.output
+    assert f"2 sequences, {rest} frames" in result.output
     summary = json.loads(run_cli("info", store, "--json").output)
     assert [u["shard"] for u in summary["unreadable_shards"]] == [bad] and summary["sequences"] == 2
 

@@ -15,7 +15,6 @@ import zarr
 from hoi_controller.data import WindowDataset, WindowLoader, load_stats
 from mob_builder.errors import StoreError
 from mob_builder.store.reader import MobStore
-from tests.factories import walk_store
 
 K = 4
 
@@ -43,9 +42,9 @@ PLAIN_WINDOWS = textwrap.dedent('''
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """Six walks, mirrored, one shard each; one capture lands in the test split."""
-    return walk_store(tmp_path_factory, 6, 90, shard_size=1, test_fraction=0.3, mirror=True)
+def store(split_store):
+    """Six walks, mirrored, one shard each; one capture lands in the test split (conftest's)."""
+    return split_store
 
 
 def run_starts(path, split="train") -> set[tuple[int, int, int]]:

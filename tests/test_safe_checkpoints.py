@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from tests.factories import random_smplh_model, walk_store
+from tests.factories import random_smplh_model
 from typer.testing import CliRunner
 
 import hoi_controller.train as train_module
@@ -28,9 +28,9 @@ from mob_builder.store.reader import MobStore
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    """Three walks, one shard each."""
-    return walk_store(tmp_path_factory, 3, 90, shard_size=1)
+def store(walk_store):
+    """Three walks, one shard each (conftest's shared store)."""
+    return walk_store
 
 
 def tiny(*extra: str):

@@ -12,8 +12,6 @@ import zarr
 from mob_builder.store.reader import MobStore
 from mob_builder.store.schema import schema_table
 from mob_builder.store.validate import validate_store
-from pipeline.ingest import ingest
-from tests.factories import amass_npz
 
 PLAIN_READER = textwrap.dedent('''
     import json, sys
@@ -44,15 +42,9 @@ PLAIN_READER = textwrap.dedent('''
 
 
 @pytest.fixture(scope="module")
-def small_store(tmp_path_factory):
-    root = tmp_path_factory.mktemp("corpus") / "amass"
-    for i, fps in enumerate([120.0, 59.94, 30.0]):
-        amass_npz(root / f"S{i}" / f"walk_{i}_poses.npz", num_frames=int(fps), fps=fps, seed=i,
-                  rate_key="mocap_framerate" if i % 2 else "mocap_frame_rate")
-    out = tmp_path_factory.mktemp("store") / "mob.zarr"
-    summary = ingest(root, out, workers=0, progress=False)
-    assert summary.ingested_files == 3 and not summary.failed
-    return out
+def small_store(bare_store):
+    """Three walks recorded at 120, 59.94 and 30 fps (both AMASS rate keys), no windows (conftest's)."""
+    return bare_store
 
 
 def test_plain_zarr_and_dask_reconstruct_a_sequence(small_store):

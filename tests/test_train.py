@@ -21,19 +21,6 @@ from hoi_controller.train import (
     make_scheduler,
     train,
 )
-from mob_builder.demo import write_demo_corpus
-from pipeline.ingest import ingest
-from pipeline.windows import build_windows
-
-
-@pytest.fixture(scope="module")
-def demo_store(tmp_path_factory):
-    """A fixed small subset of the demo corpus: its first 4 motions (walks, sit, crouch)."""
-    root = tmp_path_factory.mktemp("train")
-    write_demo_corpus(root / "demo", n=4, seed=0)
-    ingest(root / "demo", root / "mob.zarr", "amass", workers=0, progress=False)
-    build_windows(str(root / "mob.zarr"), workers=0, progress=False)
-    return root / "mob.zarr"
 
 
 def tiny(*extra: str):
@@ -163,11 +150,9 @@ def test_unknown_config_key_is_an_error(demo_store, tmp_path):
     assert result.exit_code == 2 and "train.lrr" in result.output
 
 
-def test_store_without_windows_fails_at_start(tmp_path):
-    write_demo_corpus(tmp_path / "demo", n=1, seed=1)
-    ingest(tmp_path / "demo", tmp_path / "bare.zarr", "amass", workers=0, progress=False)
+def test_store_without_windows_fails_at_start(bare_store, tmp_path):
     with pytest.raises(TrainingError, match="no training windows .*run mob-builder windows"):
-        run(tmp_path / "bare.zarr", tmp_path / "run", 1)
+        run(bare_store, tmp_path / "run", 1)
 
 
 def test_checkpoint_of_another_feature_layout_is_refused(demo_store, tmp_path):

@@ -7,7 +7,6 @@ import shutil
 import numpy as np
 import pytest
 import zarr
-from tests.factories import walk_store
 
 import mob_builder.canonical.windows as windows_module
 import pipeline.windows as pipeline_windows
@@ -21,17 +20,10 @@ class Killed(BaseException):
     """Stands in for SIGKILL: not an Exception, so no task runner catches it as a shard failure."""
 
 
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    """Two walks, one shard each, windows (hard contacts) and statistics."""
-    return walk_store(tmp_path_factory, 2, 45, shard_size=1)
-
-
 @pytest.fixture
-def store(built, tmp_path):
-    out = tmp_path / "mob.zarr"
-    shutil.copytree(built, out)
-    return out
+def store(store_copy):
+    """A private copy of conftest's three walks, one shard each, windows (hard contacts) and statistics."""
+    return store_copy
 
 
 def index(path) -> list[dict]:
