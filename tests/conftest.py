@@ -54,9 +54,9 @@ def mannequin():
 # Built once per session and shared by every module: a test must not change them (it copies one
 # first, e.g. with ``store_copy``); teardown fails naming the store when a file under it changed.
 
-#: The shared walks: one per shard, recorded at AMASS's three common rates, 3 s each at 30 fps.
+#: The shared walks: one per shard, recorded at AMASS's three common rates, 1.5 s each at 30 fps.
 WALK_RATES = (120.0, 59.94, 30.0)
-WALK_FRAMES = 90
+WALK_FRAMES = 45
 
 
 def _fingerprint(path: Path) -> dict[str, tuple[int, int]]:
