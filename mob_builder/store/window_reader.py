@@ -109,19 +109,6 @@ class ShardData:
     volumes: dict[str, np.ndarray]
 
 
-@dataclass(frozen=True)
-class ExampleSpec:
-    """What one example holds: ``rollout`` K (K + 1 steps), the goal horizon (steps) and masking."""
-
-    rollout: int = 4
-    goal_horizon: int = 30
-    goal_keep_prob: float = 0.5
-    goal_drop_all_prob: float = 0.2
-
-    def __post_init__(self) -> None:
-        if self.rollout < 0 or self.goal_horizon < 1:
-            raise ValueError(f"need rollout >= 0 and goal_horizon >= 1, got {self.rollout}, {self.goal_horizon}")
-
 def _read(array: zarr.Array, where: str, name: str) -> np.ndarray:
     try:
         return np.asarray(array[...])
