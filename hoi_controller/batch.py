@@ -19,7 +19,9 @@ import torch
 from torch.utils.data import get_worker_info
 
 from mob_builder.canonical.occupancy import PackedVolumes
-from mob_builder.store.window_reader import GOAL_PARTS, WINDOW_ARRAYS, ShardData, ShardIndex
+from hoi_controller.config import TrainConfig
+from mob_builder.canonical.features import GOAL_PARTS
+from mob_builder.store.window_reader import WINDOW_ARRAYS, ShardData, ShardIndex
 
 #: arrays gathered at every step of an example
 STEP_ARRAYS = ("x", "h", "y", "occupancy", "frame", "frame_index")
@@ -34,12 +36,13 @@ ALIGN = 64  # bytes: each array of a buffer starts on a cache line
 
 @dataclass(frozen=True)
 class ExampleSpec:
-    """What one example holds: ``rollout`` K (K + 1 steps), the goal horizon (steps) and masking."""
+    """What one example holds: ``rollout`` K (K + 1 steps), the goal horizon (steps) and masking.
+    Defaults are the training config's (:class:`~hoi_controller.config.TrainConfig`), stated once there."""
 
-    rollout: int = 4
-    goal_horizon: int = 30
-    goal_keep_prob: float = 0.5
-    goal_drop_all_prob: float = 0.2
+    rollout: int = TrainConfig.rollout_steps
+    goal_horizon: int = TrainConfig.goal_horizon
+    goal_keep_prob: float = TrainConfig.goal_keep_prob
+    goal_drop_all_prob: float = TrainConfig.goal_drop_all_prob
 
     def __post_init__(self) -> None:
         if self.rollout < 0 or self.goal_horizon < 1:

@@ -188,9 +188,10 @@ class WindowDataset(IterableDataset):
     missing, unreadable or hold non-finite values instead of raising :class:`StoreError`.
     """
 
-    def __init__(self, stores, *, split: str = "train", rollout: int = 4, batch_size: int = 256,
-                 buffer_size: int = 20_000, goal_horizon: int = 30, goal_keep_prob: float = 0.5,
-                 goal_drop_all_prob: float = 0.2, seed: int = 0, drop_last: bool = False, rank: int | None = None,
+    def __init__(self, stores, *, split: str = "train", rollout: int = ExampleSpec.rollout, batch_size: int = 256,
+                 buffer_size: int = 20_000, goal_horizon: int = ExampleSpec.goal_horizon,
+                 goal_keep_prob: float = ExampleSpec.goal_keep_prob,
+                 goal_drop_all_prob: float = ExampleSpec.goal_drop_all_prob, seed: int = 0, drop_last: bool = False, rank: int | None = None,
                  world_size: int | None = None, skip_bad_shards: bool = False,
                  storage_options: dict | None = None) -> None:
         super().__init__()

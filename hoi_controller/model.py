@@ -37,9 +37,8 @@ from mob_builder.canonical.occupancy import (
     DenseVolumes,
     PackedVolumes,
 )
-from mob_builder.canonical.features import GOAL_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.features import GOAL_PARTS, GOAL_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
 
-GOAL_PARTS = GOAL_WIDTH // 3  # root, left wrist, right wrist, left foot, right foot
 PATCH = 5  # cells per patch edge in the 125-token occupancy mode (5^3 patches of 5^3 cells)
 STD_FLOOR = 1e-6  # features with a smaller std are left unscaled (std taken as 1)
 

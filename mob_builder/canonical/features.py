@@ -29,6 +29,7 @@ import torch
 
 from mob_builder.conventions import (
     BODY_JOINT_NAMES,
+    BODY_MIRROR_PERMUTATION,
     CONTROLLER_FPS,
     FOOT_JOINTS,
     GOAL_JOINTS,
@@ -117,7 +118,8 @@ TARGET_LAYOUT = Layout(
     Field("next_state", STATE_LAYOUT.width, "(state)", "canonical of this step", "pose state of the next step"),
     Field("future_positions", 15, "m", "canonical of the next step", "root, wrists, feet two steps ahead, [5, 3]"),
 )
-GOAL_WIDTH = 3 * len(GOAL_JOINTS)
+GOAL_PARTS = len(GOAL_JOINTS)  # root, left wrist, right wrist, left foot, right foot
+GOAL_WIDTH = 3 * GOAL_PARTS
 
 
 def _t(a) -> torch.Tensor:
@@ -273,18 +275,15 @@ def _mirror_rot6d(flat: torch.Tensor, joints: list[int] | None) -> torch.Tensor:
     return rot[..., joints, :, :].flatten(-3) if joints is not None else rot.flatten(-3)
 
 
-def _swap(names: tuple[str, ...]) -> list[int]:
-    out = []
-    for name in names:
-        other = name.replace("left_", "#").replace("right_", "left_").replace("#", "right_")
-        out.append(names.index(other))
-    return out
+def _subset_swap(joints: tuple[int, ...]) -> list[int]:
+    """Left/right partners within a subset of body joints, as positions in ``joints`` (from the one
+    mirror permutation, :data:`~mob_builder.conventions.BODY_MIRROR_PERMUTATION`)."""
+    return [joints.index(BODY_MIRROR_PERMUTATION[j]) for j in joints]
 
 
-_BODY_SWAP = _swap(BODY_JOINT_NAMES)
-_GOAL_NAMES = tuple(BODY_JOINT_NAMES[j] for j in GOAL_JOINTS)
-_GOAL_SWAP = _swap(_GOAL_NAMES)
-_FOOT_SWAP = _swap(tuple(BODY_JOINT_NAMES[j] for j in FOOT_JOINTS))
+_BODY_SWAP = list(BODY_MIRROR_PERMUTATION)
+_GOAL_SWAP = _subset_swap(tuple(GOAL_JOINTS))
+_FOOT_SWAP = _subset_swap(tuple(FOOT_JOINTS))
 
 
 def mirror_state(x: torch.Tensor) -> torch.Tensor:
