@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
-from mob_builder.canonical.occupancy import PackedVolumes
+from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.store.window_reader import GOAL_PARTS, WINDOW_ARRAYS, ShardData, ShardIndex
 
 #: arrays gathered at every step of an example
@@ -104,9 +104,9 @@ def allocate_buffer(layout: Layout) -> tuple[dict[str, np.ndarray], dict[str, to
 
 def as_batch(tensors: dict[str, torch.Tensor]) -> dict:
     """The batch (module table of :mod:`hoi_controller.data`) from a buffer's tensors: the volume
-    arrays become one :class:`PackedVolumes`."""
+    arrays become one :class:`~mob_builder.canonical.volumes.SceneVolumes`."""
     batch = dict(tensors)
-    batch["volumes"] = PackedVolumes(*(batch.pop(name) for name in VOLUME_FIELDS))
+    batch["volumes"] = SceneVolumes(*(batch.pop(name) for name in VOLUME_FIELDS))
     return batch
 
 
@@ -217,7 +217,7 @@ class RingWriter:
         if self.last is None:
             return batch
         (slot, layout), self.last = self.last, None
-        message = {k: v for k, v in batch.items() if not isinstance(v, (torch.Tensor, PackedVolumes))}
+        message = {k: v for k, v in batch.items() if not isinstance(v, (torch.Tensor, SceneVolumes))}
         message["ring_block"] = (slot, layout, None if self.sent[slot] else self.blocks[slot])
         self.sent[slot] = True
         return message

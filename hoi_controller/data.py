@@ -24,7 +24,7 @@ key                   shape           meaning
 ``sequence``          [B]             row of the sequence in its shard's ``sequence/*``, int64
 ``window``            [B]             row of the first step in its shard's ``windows/*``, int64
 ``mirrored``          [B]             mirrored copy, bool
-``volumes``           PackedVolumes   scene volumes (store bits, packed) of the batch's sequences, each once
+``volumes``           SceneVolumes    scene volumes (store bits, packed) of the batch's sequences, each once
 ``volume_index``      [B]             which volume of ``volumes`` each example stands in, int64
 ``worker``            int             loader worker that made the batch (bookkeeping for resuming)
 ``batch_index``       int             number of the batch within that worker's epoch

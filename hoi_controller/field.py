@@ -13,18 +13,19 @@ the correction and the cap), so the choice of unit only matters for the ``|dp|^2
 the field loss.
 
 **Occupied voxels are scene voxels at the authors' 8 cm**: the batch's ``volumes``
-(:class:`~mob_builder.canonical.occupancy.PackedVolumes`, the fine scene volume of each
+(:class:`~mob_builder.canonical.volumes.SceneVolumes`, the fine scene volume of each
 sequence, 4 cm in MOB, True = solid; outside the volume counts as solid) coarsened to
 ``field_unit`` (``ModelConfig.field_unit``, default 0.08 m; 0 = as they are) by the integer
 factor ``round(field_unit / unit)`` per volume, a coarse voxel **solid only where all its
-voxels are** (free if any is; :func:`coarsen_volumes`, same origin, blocks anchored at voxel
-0), read through :class:`SceneVolumes` (prepared once per batch and unit). The authors' code
-ran the field on an 8 cm global grid; the fine 4 cm scene is tighter than what it saw (see
-"On ground truth"). The penetration loss (``hoi_controller.losses``) keeps reading the fine
-volumes. The 25^3 canonical grid (8 cm cells, a cell is occupied when it merely *intersects*
-solid scene) is far too conservative: MOB scenes are tight (solid is everywhere the body never
-went), and on ground-truth motion that grid put most limb joints in "occupied" cells and made
-the field remove most of the root motion.
+voxels are** (free if any is; :func:`~mob_builder.canonical.volumes.coarsen_volumes`, same
+origin, blocks anchored at voxel 0; :meth:`~mob_builder.canonical.volumes.SceneVolumes.of`
+makes it once per batch and keeps it on the batch's volumes). The authors' code ran the field
+on an 8 cm global grid; the fine 4 cm scene is tighter than what it saw (see "On ground
+truth"). The penetration loss (``hoi_controller.losses``) keeps reading the fine volumes. The
+25^3 canonical grid (8 cm cells, a cell is occupied when it merely *intersects* solid scene)
+is far too conservative: MOB scenes are tight (solid is everywhere the body never went), and
+on ground-truth motion that grid put most limb joints in "occupied" cells and made the field
+remove most of the root motion.
 
 Interpretation, with the authors' public code (Motion-Occupancy-Base, ``utils/occu.py``,
 ``models/ctrl_transf.py``) filling what the paper leaves open; every constant is in
@@ -64,11 +65,9 @@ columns outside ``gamma < distance <= 0.725 m`` get zero weight. So ``P_i`` are 
 scene's voxel centres (a brute-force sum over every solid voxel agrees to float precision,
 tested). Counts come from a prefix sum along z of the padded dense volumes (two lookups per
 column, whatever the band height), so :func:`regulate` costs ``O(B * C)`` lookups and
-elementwise work. On 2 CPU cores, B = 256 of the demo corpus (48 volumes, 20 M voxels at
-4 cm): preparing the fine volumes about 35-40 ms (:meth:`SceneVolumes.of`, shared with the
-penetration loss), coarsening them to 8 cm and its prefix sums about 7 ms more (2.6 M
-voxels), both cached per batch object; then :func:`regulate` about 3 ms at 8 cm (10 ms at
-4 cm).
+elementwise work. Per batch, on top: the padded dense volumes (shared with the penetration
+loss and canonical occupancy), the coarsened ones and their prefix sums, each made once and
+kept on the batch's volumes, so the steps of a rollout reuse them.
 
 On ground truth. MOB scenes are the complement of the swept body, so in the band a walk's
 corridor is free only about 0.15-0.3 m either side of the feet, inside the field's reach.
@@ -86,209 +85,23 @@ from __future__ import annotations
 
 import functools
 import math
-import weakref
 from dataclasses import dataclass
 
 import torch
 
-from mob_builder.canonical.occupancy import (
-    CELL_SIZE,
-    NUM_CELLS,
-    DenseVolumes,
-    PackedVolumes,
-)
-from mob_builder.conventions import BODY_JOINT_NAMES
 from mob_builder.canonical.features import (
     STATE_LAYOUT,
     STEP_SECONDS,
     TARGET_LAYOUT,
     world_from_canonical,
 )
+from mob_builder.canonical.occupancy import CELL_SIZE, NUM_CELLS
+from mob_builder.canonical.volumes import SceneVolumes, grid_coordinates
+from mob_builder.conventions import BODY_JOINT_NAMES
 
 FIELD_UNIT = CELL_SIZE  # m: the scene unit the field sees by default (the authors' 8 cm grid)
 BAND_TOLERANCE = 1e-6  # m: voxel centres this close outside the band's edges count as in it
 _FEET = [BODY_JOINT_NAMES.index("left_foot") - 1, BODY_JOINT_NAMES.index("right_foot") - 1]  # rows of joint_positions
-
-
-# --- scene volumes prepared for lookups -----------------------------------------------------------
-
-
-@dataclass
-class SceneVolumes:
-    """Scene volumes (True = solid) prepared for point and column lookups, on one device.
-
-    solid ``[N]`` bool: the volumes unpacked, each padded by one solid voxel on every side and
-    concatenated (as :class:`~mob_builder.canonical.occupancy.DenseVolumes`); column_prefix
-    ``[N]`` (uint8, or a wider integer for columns over 255 voxels): the same layout holding,
-    per voxel, the solid voxels at or below it in its padded column; starts ``[V]`` int64:
-    first element of each padded volume; shapes ``[V, 3]`` int64 (unpadded); origins
-    ``[V, 3]`` float64 (m, min corner of voxel 0); units ``[V]`` float64 (m).
-
-    Everything outside a volume is solid (the edge of the known world is a wall). Make one
-    with :meth:`of`, as they are or coarsened to a unit (what the field reads); preparing costs
-    one unpack and one cumulative sum along z over the batch's volumes (about 35 ms for 20 M
-    voxels on 2 CPU cores; coarsening to 8 cm about 7 ms more), and :meth:`of` keeps the last
-    few prepared batches, so the ``K + 1`` steps of a rollout share one preparation.
-    """
-
-    solid: torch.Tensor
-    column_prefix: torch.Tensor
-    starts: torch.Tensor
-    shapes: torch.Tensor
-    origins: torch.Tensor
-    units: torch.Tensor
-
-    @classmethod
-    def of(cls, volumes: PackedVolumes | DenseVolumes | SceneVolumes, unit: float = 0.0) -> SceneVolumes:
-        """``volumes`` prepared, coarsened to ``unit`` (m; 0 = each volume's own unit; cached per object).
-
-        With ``unit > 0`` each volume of edge ``u`` is coarsened by the integer factor
-        ``f = round(unit / u)`` (:func:`coarsen_volumes`; ``f <= 1``: unchanged), so its voxels
-        are ``f u`` (``unit`` itself where it is a multiple of ``u``). Preparations are cached
-        per ``(volumes object, factors)``: the fine one (all factors 1, what the penetration loss
-        reads) and the coarse one (what the field reads) are made once per batch, and a
-        :class:`SceneVolumes` that needs no coarsening is returned as is.
-        """
-        if not isinstance(volumes, (PackedVolumes, DenseVolumes, SceneVolumes)):
-            raise TypeError(f"expected PackedVolumes, DenseVolumes or SceneVolumes, got {type(volumes).__name__}")
-        factors = coarsening_factors(volumes.units, unit)
-        coarse = any(f > 1 for f in factors)
-        if isinstance(volumes, SceneVolumes) and not coarse:
-            return volumes
-        key = (id(volumes), factors if coarse else ())
-        hit = _PREPARED.get(key)
-        if hit is not None and hit[0]() is volumes:
-            return hit[1]
-        if coarse:
-            prepared = cls._prepare(coarsen_volumes(cls.of(volumes), factors))
-        else:
-            prepared = cls._prepare(volumes.unpacked() if isinstance(volumes, PackedVolumes) else volumes)
-        while len(_PREPARED) >= _CACHE_SIZE:
-            _PREPARED.pop(next(iter(_PREPARED)))
-        try:  # dropped when the batch's volumes are
-            _PREPARED[key] = (weakref.ref(volumes, lambda _, key=key: _PREPARED.pop(key, None)), prepared)
-        except TypeError:  # not weak-referenceable: no caching
-            pass
-        return prepared
-
-    @classmethod
-    def _prepare(cls, dense: DenseVolumes) -> SceneVolumes:
-        """Padded dense volumes plus the prefix sums of their columns."""
-        height = int(dense.shapes[:, 2].max()) + 2 if dense.shapes.numel() else 1  # longest padded column
-        dtype = torch.uint8 if height <= 255 else torch.int16 if height <= 32767 else torch.int32
-        prefix = torch.empty(dense.solid.shape, dtype=dtype, device=dense.solid.device)
-        cells = dense.solid.view(torch.uint8) if dtype == torch.uint8 else dense.solid
-        for start, shape in zip(dense.starts.tolist(), (dense.shapes + 2).tolist()):
-            count = shape[0] * shape[1] * shape[2]
-            torch.cumsum(cells[start:start + count].view(-1, shape[2]), dim=1, dtype=dtype,
-                         out=prefix[start:start + count].view(-1, shape[2]))
-        return cls(dense.solid, prefix, dense.starts, dense.shapes, dense.origins, dense.units)
-
-    def voxel_index(self, volume_index: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        """Voxel ``[B, ..., 3]`` int64 (any range) holding world ``points [B, ..., 3]`` (m) of volumes ``volume_index [B]``."""
-        lead = (-1,) + (1,) * (points.dim() - 2)
-        origin = self.origins[volume_index].reshape(*lead, 3)
-        unit = self.units[volume_index].reshape(*lead, 1)
-        return torch.floor((points.detach().to(torch.float64) - origin) / unit).to(torch.int64)
-
-    def voxel_centres(self, volume_index: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
-        """World centres ``[B, ..., 3]`` float64 (m) of voxels ``ijk [B, ..., 3]``."""
-        lead = (-1,) + (1,) * (ijk.dim() - 2)
-        origin = self.origins[volume_index].reshape(*lead, 3)
-        unit = self.units[volume_index].reshape(*lead, 1)
-        return origin + (ijk.to(torch.float64) + 0.5) * unit
-
-    def solid_voxels(self, volume_index: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
-        """Solid flags ``[B, ...]`` of voxels ``ijk [B, ..., 3]`` (any range; outside = solid)."""
-        lead = (-1,) + (1,) * (ijk.dim() - 2)
-        padded = (self.shapes[volume_index] + 2).reshape(*lead, 3)  # padded shape
-        p = torch.minimum((ijk + 1).clamp(min=0), padded - 1)  # out of range -> the solid border
-        flat = (p[..., 0] * padded[..., 1] + p[..., 1]) * padded[..., 2] + p[..., 2]
-        return self.solid[flat + self.starts[volume_index].reshape(lead)]
-
-    def solid_at(self, volume_index: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        """Solid flags ``[B, ...]`` at world ``points [B, ..., 3]`` (m; outside a volume = solid)."""
-        return self.solid_voxels(volume_index, self.voxel_index(volume_index, points))
-
-    def column_counts(self, volume_index: torch.Tensor, ixy: torch.Tensor, k_low: torch.Tensor,
-                      k_high: torch.Tensor) -> torch.Tensor:
-        """Solid voxels ``[B, C]`` int64 with ``k_low <= k <= k_high`` in columns ``ixy [B, C, 2]``.
-
-        ``k_low``, ``k_high`` ``[B]`` int64 (any range; empty when ``k_high < k_low``); voxels
-        outside the volume count as solid. Two prefix lookups per column.
-        """
-        shape = self.shapes[volume_index] + 2  # [B, 3] padded
-        p = torch.minimum((ixy + 1).clamp(min=0), shape[:, None, :2] - 1)  # [B, C, 2]
-        base = (p[..., 0] * shape[:, 1, None] + p[..., 1]) * shape[:, 2, None] + self.starts[volume_index][:, None]
-        low, high = k_low + 1, k_high + 2  # padded, high exclusive
-        lo = torch.minimum(low.clamp(min=0), shape[:, 2])  # [B] within the padded column
-        hi = torch.maximum(torch.minimum(high.clamp(min=0), shape[:, 2]), lo)
-        # solid voxels at padded heights [lo, hi) = prefix[hi - 1] - prefix[lo - 1] (prefix[-1] = 0)
-        top = self.column_prefix[base + (hi - 1).clamp(min=0)[:, None]].to(torch.int64)
-        bottom = self.column_prefix[base + (lo - 1).clamp(min=0)[:, None]].to(torch.int64)
-        inside = torch.where((hi > 0)[:, None], top, 0) - torch.where((lo > 0)[:, None], bottom, 0)
-        beyond = (high - low).clamp(min=0) - (hi - lo)  # [B] band voxels above or below the volume
-        return inside + beyond[:, None]
-
-
-_CACHE_SIZE = 8  # the last four batches, fine and coarse
-_PREPARED: dict[tuple[int, tuple[int, ...]], tuple[weakref.ref, SceneVolumes]] = {}
-
-
-def coarsening_factors(units: torch.Tensor, unit: float) -> tuple[int, ...]:
-    """Per volume of edge ``units [V]`` (m), the integer factor ``round(unit / u)`` (at least 1; all 1 for ``unit = 0``)."""
-    if not unit or unit <= 0:
-        return (1,) * int(units.numel())
-    return tuple(max(1, math.floor(unit / u + 0.5)) for u in units.tolist())
-
-
-def coarsen_volumes(volumes: SceneVolumes | DenseVolumes, factors: tuple[int, ...] | list[int]) -> DenseVolumes:
-    """The volumes coarsened by an integer factor each: a coarse voxel is solid only where all its voxels are.
-
-    Volume ``v`` of shape ``(X, Y, Z)``, edge ``u`` and origin ``o`` becomes
-    ``ceil((X, Y, Z) / f)`` voxels of edge ``f u``, same origin: coarse voxel ``(I, J, K)`` is the
-    block of voxels ``f I .. f I + f - 1`` (and so on), anchored at voxel ``(0, 0, 0)``, and it is
-    **free if any of its voxels is free** (solid = AND over the block), as the authors' 8 cm
-    grid would see a 4 cm scene. The last block along an axis may stick out of the volume
-    (``X`` not a multiple of ``f``); its missing voxels count as solid for the AND, i.e. it is
-    solid only where its existing voxels all are (so a coarse voxel extends the free space of
-    the volume's last voxels up to ``f - 1`` voxels past its edge, which outside the volume
-    would otherwise count as solid). ``f = 1`` keeps a volume as it is. Vectorised: per
-    volume and axis, ``f`` strided gathers and ANDs (no loop over voxels).
-    """
-    factors = [int(f) for f in factors]
-    device = volumes.solid.device
-    fine = volumes.shapes.tolist()
-    coarse = [[-(-n // f) for n in shape] for shape, f in zip(fine, factors)]  # ceil
-    sizes = [(a + 2) * (b + 2) * (c + 2) for a, b, c in coarse]
-    starts = [0]
-    for size in sizes[:-1]:
-        starts.append(starts[-1] + size)
-    solid = torch.ones(sum(sizes), dtype=torch.bool, device=device)
-    for v, (f, start, (x, y, z), (cx, cy, cz)) in enumerate(zip(factors, volumes.starts.tolist(), fine, coarse)):
-        source = volumes.solid[start:start + (x + 2) * (y + 2) * (z + 2)].view(x + 2, y + 2, z + 2)
-        target = solid[starts[v]:starts[v] + sizes[v]].view(cx + 2, cy + 2, cz + 2)[1:-1, 1:-1, 1:-1]
-        if f == 1:
-            target.copy_(source[1:-1, 1:-1, 1:-1])
-            continue
-        # AND of the f voxels of each block, one axis at a time (strided gathers of the padded
-        # volume, padded index 1 + i for voxel i): past the last voxel the solid border (clamped
-        # index) stands in for the missing voxels, so the tail block is the AND of those it has
-        out = source
-        for axis, (n, c) in enumerate(((x, cx), (y, cy), (z, cz))):
-            part = None
-            for k in range(f):
-                if f * c + k - f + 1 <= n + 1:  # the last block's voxel k lies in the padded volume: a view
-                    picked = out.narrow(axis, 1 + k, f * (c - 1) + 1)[(slice(None),) * axis + (slice(None, None, f),)]
-                else:
-                    picked = out.index_select(axis, (1 + k + f * torch.arange(c, device=device)).clamp(max=n + 1))
-                part = picked.clone() if part is None else part.logical_and_(picked)
-            out = part
-        target.copy_(out)
-    units = volumes.units * torch.tensor(factors, dtype=volumes.units.dtype, device=volumes.units.device)
-    shapes = torch.tensor(coarse, dtype=torch.int64, device=volumes.shapes.device).reshape(-1, 3)
-    return DenseVolumes(solid, torch.tensor(starts, dtype=torch.int64, device=device)[:len(sizes)], shapes,
-                        volumes.origins, units)
 
 
 # --- the field ------------------------------------------------------------------------------------
@@ -384,7 +197,7 @@ def band_columns(scene: SceneVolumes, volume_index: torch.Tensor, frame: torch.T
         rot = world_from_canonical(f[:, 2])[:, :2, :2]  # [B, 2, 2] canonical -> world
         anchor_world = torch.einsum("bij,bj->bi", rot, anchor.detach().to(torch.float64)) + f[:, :2]  # [B, 2]
         origin, unit = scene.origins[volume_index], scene.units[volume_index]  # [B, 3], [B]
-        position = (anchor_world - origin[:, :2]) / unit[:, None]  # [B, 2] in voxels
+        position = grid_coordinates(anchor_world, origin[:, :2], unit[:, None])  # [B, 2] in voxels
         middle = torch.floor(position)
         # column centre - anchor, in voxels of the world grid, then metres in the canonical frame
         frac = (middle + 0.5 - position).to(anchor.dtype)  # [B, 2] in (-0.5, 0.5]
@@ -395,8 +208,8 @@ def band_columns(scene: SceneVolumes, volume_index: torch.Tensor, frame: torch.T
         # tolerance so that centres on its edges (0.1 m is one at a 4 cm unit) are in
         low = lower.detach().to(torch.float64) - BAND_TOLERANCE
         high = upper.detach().to(torch.float64) + BAND_TOLERANCE
-        k_low = torch.ceil((low - origin[:, 2]) / unit - 0.5).to(torch.int64)
-        k_high = torch.floor((high - origin[:, 2]) / unit - 0.5).to(torch.int64)
+        k_low = torch.ceil(grid_coordinates(low, origin[:, 2], unit) - 0.5).to(torch.int64)
+        k_high = torch.floor(grid_coordinates(high, origin[:, 2], unit) - 0.5).to(torch.int64)
         counts = scene.column_counts(volume_index, middle.to(torch.int64)[:, None, :] + window[None], k_low, k_high)
         counts = counts.to(anchor.dtype) * ((unit / constants.cell_size) ** 3).to(anchor.dtype)[:, None]
         return offsets, counts  # [B, C, 2], [B, C]
@@ -473,7 +286,7 @@ def field_anchor(x: torch.Tensor, constants: FieldConstants = FIELD) -> tuple[to
 
 
 def regulate(y: torch.Tensor, x: torch.Tensor, frame: torch.Tensor,
-             volumes: PackedVolumes | DenseVolumes | SceneVolumes, volume_index: torch.Tensor,
+             volumes: SceneVolumes, volume_index: torch.Tensor,
              occupancy_mask: torch.Tensor | None = None, direction: str = "projection",
              constants: FieldConstants = FIELD, field_unit: float = FIELD_UNIT) -> tuple[torch.Tensor, FieldOutput]:
     """Apply field regulation to a prediction, in physical units.
@@ -481,15 +294,14 @@ def regulate(y: torch.Tensor, x: torch.Tensor, frame: torch.Tensor,
     y ``[B, 284]`` the prediction (TARGET_LAYOUT, denormalised); x ``[B, 269]`` the current state
     (STATE_LAYOUT, denormalised), which gives the feet (anchor and band); frame ``[B, 4]`` the
     canonical frame of step t in the world (origin x, y, heading, root z); volumes: the scene
-    volumes (the batch's ``volumes``, any of the three forms), volume_index ``[B]`` which one
-    each row stands in; occupancy_mask ``[B]`` bool, True where occupancy is given, False where
-    masked (no field); field_unit (m): the scene resolution the field sees, each volume
-    coarsened by ``round(field_unit / unit)`` (a coarse voxel free if any of its voxels is,
-    :func:`coarsen_volumes`; prepared once per batch, :meth:`SceneVolumes.of`); 0 = the
-    volumes as they are. Returns the regulated ``y [B, 284]`` and the :class:`FieldOutput`.
+    volumes (the batch's ``volumes``), volume_index ``[B]`` which one each row stands in;
+    occupancy_mask ``[B]`` bool, True where occupancy is given, False where masked (no
+    field); field_unit (m): the scene resolution the field sees, each volume coarsened by
+    ``round(field_unit / unit)`` (a coarse voxel free if any of its voxels is; made once per
+    batch, :meth:`SceneVolumes.of`); 0 = the volumes as they are. Returns the regulated ``y [B, 284]`` and the :class:`FieldOutput`.
     """
     scene = SceneVolumes.of(volumes, field_unit)
-    volume_index = volume_index.to(scene.starts.device)
+    volume_index = volume_index.to(scene.device)
     anchor, lower, upper = field_anchor(x, constants)
     root_next = y[:, TARGET_LAYOUT["next_state"]][:, STATE_LAYOUT["root_position"]]  # [B, 3] in frame t
     displacement = torch.cat([root_next[:, :2], torch.zeros_like(root_next[:, 2:])], dim=-1)  # [B, 3]
@@ -501,7 +313,7 @@ def regulate(y: torch.Tensor, x: torch.Tensor, frame: torch.Tensor,
         rows = (active & (units == unit)).nonzero().flatten()
         everything = rows.numel() == y.shape[0]
         parts = [t if everything else t[rows] for t in (volume_index, frame, anchor, lower, upper, displacement)]
-        window = column_window(unit, constants, scene.starts.device)  # [C, 2]
+        window = column_window(unit, constants, scene.device)  # [C, 2]
         offsets, counts = band_columns(scene, *parts[:5], window, constants)  # [R, C, 2], [R, C]
         part = field_correction(parts[5][:, None], offsets[:, None], counts, direction, constants)[:, 0]
         distance = torch.linalg.vector_norm(offsets, dim=-1)

@@ -27,12 +27,10 @@
 :func:`controller_loss` returns every term separately; a term switched off in the config
 (ablations "w/o L_pen", "w/o L_field") is still reported, detached, but not added.
 
-Cost (B = 256, 2 CPU cores, demo-corpus batch): one voxel lookup per joint (5,632), plus 27,
-343 and 1,331 lookups per penetrating joint not settled by the smaller cubes. Ground truth:
-under 1 ms; every joint 0.1 m off sideways: about 3 ms; 0.3 m off (most joints deep in the
-wall): about 50 ms; 1 m off (all deep, all at the fallback): 100-250 ms. On top, the batch's
-volumes are prepared once (:meth:`~hoi_controller.field.SceneVolumes.of`, shared with the
-field and cached per batch object).
+Cost: one voxel lookup per joint, plus 27, 343 and 1,331 lookups per penetrating joint not
+settled by the smaller cubes, so deep penetration costs more. The batch's padded dense volumes
+are made once and kept on them (:class:`~mob_builder.canonical.volumes.SceneVolumes`, shared
+with the field and canonical occupancy).
 """
 
 from __future__ import annotations
@@ -42,9 +40,9 @@ import functools
 import torch
 
 from hoi_controller.config import LossConfig
-from hoi_controller.field import FieldOutput, SceneVolumes
-from mob_builder.canonical.occupancy import DenseVolumes, PackedVolumes
+from hoi_controller.field import FieldOutput
 from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, frame_to_world
+from mob_builder.canonical.volumes import SceneVolumes, grid_coordinates, padded_index, padded_strides
 
 MIN_SPEED = 1e-3  # m/step: below this the field ratio is taken as 0 (authors' code)
 
@@ -111,13 +109,13 @@ def nearest_free_voxels(scene: SceneVolumes, volume_index: torch.Tensor, points:
     unit = scene.units[volume_index]  # [R]
     ijk = scene.voxel_index(volume_index, p)  # [R, 3]
     # (candidate centre - point) / unit = offset + frac
-    frac = ((ijk.to(torch.float64) + 0.5) - (p - scene.origins[volume_index]) / unit[:, None]).to(torch.float32)
+    position = grid_coordinates(p, scene.origins[volume_index], unit[:, None])  # [R, 3] in voxels
+    frac = ((ijk.to(torch.float64) + 0.5) - position).to(torch.float32)
     best = torch.full((count,), float("inf"), device=p.device)  # squared distance (voxels^2)
     choice = torch.zeros((count, 3), dtype=torch.int64, device=p.device)  # offset of the nearest free voxel
     shape = scene.shapes[volume_index]  # [R, 3]
-    padded = shape + 2
-    stride = torch.stack([padded[:, 1] * padded[:, 2], padded[:, 2], torch.ones_like(padded[:, 2])], dim=-1)
-    centre_flat = scene.starts[volume_index] + ((ijk + 1) * stride).sum(-1)  # [R] (valid where interior)
+    stride = padded_strides(shape)  # [R, 3]
+    centre_flat = padded_index(ijk, shape, scene.starts[volume_index])  # [R]
     # a point more than ``window`` voxels outside its volume has nothing free in reach
     far = ((ijk < -window) | (ijk >= shape + window)).any(-1)
     todo = (~far).nonzero().flatten()
@@ -150,7 +148,7 @@ def nearest_free_voxels(scene: SceneVolumes, volume_index: torch.Tensor, points:
 
 
 def penetration_per_sample(joints: torch.Tensor, frame: torch.Tensor,
-                           volumes: PackedVolumes | DenseVolumes | SceneVolumes, volume_index: torch.Tensor,
+                           volumes: SceneVolumes, volume_index: torch.Tensor,
                            active: torch.Tensor | None = None, window: int = PENETRATION_WINDOW) -> torch.Tensor:
     """``[B]``: ``sum_j O(p_j) |ref(p_j) - p_j|`` (m) in the scene volumes.
 
@@ -159,7 +157,7 @@ def penetration_per_sample(joints: torch.Tensor, frame: torch.Tensor,
     bool: only these samples are evaluated (others 0). Differentiable in ``joints``.
     """
     scene = SceneVolumes.of(volumes)
-    volume_index = volume_index.to(scene.starts.device)
+    volume_index = volume_index.to(scene.device)
     world = frame_to_world(joints, frame)  # [B, J, 3]
     solid = scene.solid_at(volume_index, world)  # [B, J]
     if active is not None:
@@ -193,7 +191,7 @@ def field_loss_terms(field: FieldOutput) -> dict[str, torch.Tensor]:
 
 
 def controller_loss(y_pred: torch.Tensor, y_true: torch.Tensor, frame: torch.Tensor | None,
-                    volumes: PackedVolumes | DenseVolumes | SceneVolumes | None, volume_index: torch.Tensor | None,
+                    volumes: SceneVolumes | None, volume_index: torch.Tensor | None,
                     occupancy_mask: torch.Tensor | None, normalizer, config: LossConfig,
                     field: FieldOutput | None = None) -> dict[str, torch.Tensor]:
     """Every term of the objective and their weighted sum, as scalar tensors.

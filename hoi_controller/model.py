@@ -30,14 +30,10 @@ import torch
 from torch import nn
 
 from hoi_controller.config import ModelConfig
-from hoi_controller.field import FIELD, FieldOutput, SceneVolumes, regulate
-from mob_builder.canonical.occupancy import (
-    CELLS,
-    NUM_CELLS,
-    DenseVolumes,
-    PackedVolumes,
-)
+from hoi_controller.field import FIELD, FieldOutput, regulate
 from mob_builder.canonical.features import GOAL_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.occupancy import CELLS, NUM_CELLS
+from mob_builder.canonical.volumes import SceneVolumes
 
 GOAL_PARTS = GOAL_WIDTH // 3  # root, left wrist, right wrist, left foot, right foot
 PATCH = 5  # cells per patch edge in the 125-token occupancy mode (5^3 patches of 5^3 cells)
@@ -175,15 +171,15 @@ class Controller(nn.Module):
     def predict(self, x: torch.Tensor, h: torch.Tensor, goal: torch.Tensor, goal_mask: torch.Tensor | None = None,
                 occupancy: torch.Tensor | None = None, occupancy_mask: torch.Tensor | None = None,
                 noise: torch.Tensor | None = None, generator: torch.Generator | None = None,
-                frame: torch.Tensor | None = None, volumes: PackedVolumes | DenseVolumes | SceneVolumes | None = None,
+                frame: torch.Tensor | None = None, volumes: SceneVolumes | None = None,
                 volume_index: torch.Tensor | None = None) -> Prediction:
         """:meth:`forward`, then field regulation (config.field_regulation, scene volumes given).
 
         The field reads the **scene volumes** (the batch's ``volumes`` and ``volume_index [B]``)
         around the step's canonical frame ``frame [B, 4]`` (physical: origin x, y, heading,
         root z), not the canonical grid, coarsened to ``config.field_unit`` (8 cm: a voxel free
-        if any of its 4 cm voxels is; prepared once per batch). It works in physical units (denormalised ``x`` and
-        ``y``) and its correction is added back to the normalised output, so gradients flow
+        if any of its 4 cm voxels is; made once per batch and kept on ``volumes``). It works in
+        physical units (denormalised ``x`` and ``y``) and its correction is added back to the normalised output, so gradients flow
         through it (paper: field regulation is part of training). It runs whether or not the
         network sees occupancy (``use_occupancy=False``); rows with ``occupancy_mask`` False get
         no correction. Without ``volumes`` there is no field (``Prediction.field`` None).

@@ -184,7 +184,6 @@ def rollout_losses(core: Controller, batch: dict, config: Config, sampling: floa
     steps = x_all.shape[1] - 1
     b = x_all.shape[0]
     volumes, volume_index = batch["volumes"], batch["volume_index"]
-    dense = volumes.unpacked() if device.type == "cpu" else volumes
     draw = lambda: torch.rand(b, generator=generator, device=generator.device).to(device)  # noqa: E731
     occupancy_mask = draw() >= config.train.occupancy_mask_prob  # True = given, fixed for the run
     x, h, frame = x_all[:, 0], h_all[:, 0], frames[:, 0]
@@ -201,9 +200,9 @@ def rollout_losses(core: Controller, batch: dict, config: Config, sampling: floa
             target = torch.where(own[:, None], moved, target)
         noise = torch.randn((b, core.config.noise_dim), generator=generator, device=generator.device).to(device)
         prediction = core.predict(norm.normalise("x", x), norm.normalise("h", h), goal, batch["goal_mask"],
-                                   occupancy, occupancy_mask, noise=noise, frame=frame, volumes=dense,
+                                   occupancy, occupancy_mask, noise=noise, frame=frame, volumes=volumes,
                                    volume_index=volume_index)
-        terms = controller_loss(prediction.y, norm.normalise("y", target), frame, dense, volume_index,
+        terms = controller_loss(prediction.y, norm.normalise("y", target), frame, volumes, volume_index,
                                 occupancy_mask, norm, config.loss, prediction.field)
         for key, value in terms.items():
             totals[key] = totals.get(key, 0.0) + value / steps
@@ -215,7 +214,7 @@ def rollout_losses(core: Controller, batch: dict, config: Config, sampling: floa
             fresh = unpack_occupancy(batch["occupancy"][:, k + 1])
             if use.any():
                 rows = use.nonzero(as_tuple=True)[0]
-                resampled = canonical_occupancy(dense, volume_index[rows], step["root"][rows], step["frame"][rows, 2])
+                resampled = canonical_occupancy(volumes, volume_index[rows], step["root"][rows], step["frame"][rows, 2])
                 fresh[rows] = resampled
             x = torch.where(use[:, None], step["x"], x_all[:, k + 1])
             h = torch.where(use[:, None], step["h"], h_all[:, k + 1])

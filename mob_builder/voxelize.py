@@ -27,6 +27,7 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
+from mob_builder.canonical.volumes import grid_coordinates
 from mob_builder.grid import VoxelGrid
 
 
@@ -63,7 +64,8 @@ class MotionVoxelizer:
 
     def _add_block(self, verts: torch.Tensor) -> None:
         # grid coordinates, voxel i spanning [i, i+1); float32 keeps 1e-5 m at 100 m from origin
-        coords = (verts.to(torch.float32) - self._origin.to(torch.float32)) * (1.0 / self.grid.unit)
+        coords = grid_coordinates(verts.to(torch.float32), self._origin.to(torch.float32), self.grid.unit,
+                                  by_reciprocal=True)
         coords = coords.permute(2, 0, 1).contiguous()  # [3, t, V]
         self._mark_vertices(coords)
         if self.fill:

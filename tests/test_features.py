@@ -9,7 +9,6 @@ import torch
 from mob_builder.canonical.occupancy import (
     CELL_SIZE,
     CELLS,
-    PackedVolumes,
     canonical_occupancy,
     cell_centres,
     pack_occupancy,
@@ -37,6 +36,7 @@ from mob_builder.rotations import (
     matrix_to_axis_angle,
     rotation_about_z,
 )
+from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.canonical.windows import sequence_windows
 from tests.factories import amass_npz
 
@@ -60,7 +60,7 @@ def synthetic_record(tmp_path_factory, mannequin):
 
 
 def windows_of(record):
-    volume = PackedVolumes.from_dense([record.scene], [record.grid.origin], [record.grid.unit])
+    volume = SceneVolumes.from_dense([record.scene], [record.grid.origin], [record.grid.unit])
     return sequence_windows(record.joints, record.motion.poses, np.asarray(record.info["foot_rest_height"]), volume)
 
 
@@ -201,7 +201,7 @@ def test_canonical_occupancy_matches_exact_cell_voxel_intersection(quarter_turns
     unit = 0.04
     volume = rng.random((110, 110, 64)) < 0.02
     origin = np.array([-2.2, -2.2, -0.3])
-    packed = PackedVolumes.from_dense([volume], [origin], [unit])
+    packed = SceneVolumes.from_dense([volume], [origin], [unit])
     for _ in range(3):
         heading = rng.integers(0, 4) * np.pi / 2 if quarter_turns else rng.uniform(-np.pi, np.pi)
         root = np.array([*rng.uniform(-0.2, 0.2, 2), rng.uniform(0.8, 1.1)])
@@ -219,7 +219,7 @@ def test_canonical_occupancy_on_a_real_scene_volume(walk_record):
     """On a MOB volume (large solid regions) at the body's real headings, >= 99 % of cells agree
     with the exact intersection and none is marked without touching solid."""
     record, _ = walk_record
-    packed = PackedVolumes.from_dense([record.scene], [record.grid.origin], [record.grid.unit])
+    packed = SceneVolumes.from_dense([record.scene], [record.grid.origin], [record.grid.unit])
     for frame in (10, 50, 90):
         heading = float(heading_of(torch.as_tensor(record.joints[frame])))
         root = record.joints[frame, 0].astype(np.float64)
@@ -232,19 +232,17 @@ def test_canonical_occupancy_on_a_real_scene_volume(walk_record):
 
 def test_canonical_occupancy_counts_outside_as_occupied_and_is_device_dtype_stable():
     free = np.zeros((30, 30, 30), bool)  # a 1.2 m cube of free space: the 2 m grid pokes out
-    packed = PackedVolumes.from_dense([free], [[-0.6, -0.6, 0.0]], [0.04])
+    packed = SceneVolumes.from_dense([free], [[-0.6, -0.6, 0.0]], [0.04])
     occ = canonical_occupancy(packed, torch.zeros(1, dtype=torch.int64), torch.tensor([[0.0, 0.0, 0.6]]),
                               torch.tensor([0.3]))[0].view(CELLS, CELLS, CELLS)
     assert occ[0].all() and occ[-1].all()  # the sides of the grid are outside: occupied
     assert not occ[12, 6, 12]  # the root's own cell is free
-    dense = packed.unpacked()
     args = (torch.zeros(2, dtype=torch.int64), torch.tensor([[0.0, 0.0, 0.6], [0.1, 0.0, 0.5]]), torch.tensor([0.3, -1.0]))
-    assert torch.equal(canonical_occupancy(packed, *args), canonical_occupancy(dense, *args))
-    packed_bits = pack_occupancy(canonical_occupancy(dense, *args))
+    packed_bits = pack_occupancy(canonical_occupancy(packed, *args))
     assert packed_bits.shape == (2, 1954)
-    assert torch.equal(unpack_occupancy(torch.as_tensor(packed_bits)), canonical_occupancy(dense, *args))
+    assert torch.equal(unpack_occupancy(torch.as_tensor(packed_bits)), canonical_occupancy(packed, *args))
     with pytest.raises(ValueError, match="share a unit"):
-        two = PackedVolumes.from_dense([free, free], [[0, 0, 0], [0, 0, 0]], [0.04, 0.05])
+        two = SceneVolumes.from_dense([free, free], [[0, 0, 0], [0, 0, 0]], [0.04, 0.05])
         canonical_occupancy(two, torch.tensor([0, 1]), torch.zeros(2, 3), torch.zeros(2))
 
 

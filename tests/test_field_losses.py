@@ -2,7 +2,7 @@
 
 Both read the scene volumes (True = solid, outside = solid): the penetration loss the fine
 ones, the field the same coarsened to ``field_unit`` (8 cm by default, a coarse voxel free if
-any of its voxels is). Hand cases use small hand-made :class:`PackedVolumes` and the frame
+any of its voxels is). Hand cases use small hand-made :class:`SceneVolumes` and the frame
 ``(0, 0, pi/2, root z)`` whose canonical axes are the world axes (x right, y forward, z up,
 metres); displacements are metres per 0.1 s step. Hand cases of the field's geometry are built
 on the 4 cm voxels and run with ``field_unit=0`` (the scene as it is). The last tests run on
@@ -12,6 +12,7 @@ real windows built from a small store (ground-truth motion).
 from __future__ import annotations
 
 import math
+import pickle
 import time
 
 import numpy as np
@@ -22,10 +23,7 @@ from hoi_controller.config import LossConfig
 from hoi_controller.field import (
     FIELD,
     FieldOutput,
-    SceneVolumes,
     band_columns,
-    coarsen_volumes,
-    coarsening_factors,
     column_weights,
     column_window,
     field_anchor,
@@ -44,13 +42,13 @@ from hoi_controller.losses import (
     rotation_mask,
 )
 from hoi_controller.model import Normalizer
-from mob_builder.canonical.occupancy import PackedVolumes
 from mob_builder.canonical.features import (
     STATE_LAYOUT,
     TARGET_LAYOUT,
     frame_to_world,
     to_canonical,
 )
+from mob_builder.canonical.volumes import SceneVolumes, coarsen_volumes, coarsening_factors
 
 ROOT_HEIGHT = 0.9
 UNIT = 0.04
@@ -58,13 +56,13 @@ ORIGIN = (-1.5, -1.5, -0.04)  # voxel centres at -1.48 + 0.04 i (x, y) and -0.02
 SHAPE = (75, 75, 55)  # 3 x 3 x 2.2 m
 
 
-def scene(fill=None, unit=UNIT, origin=ORIGIN, shape=SHAPE) -> PackedVolumes:
+def scene(fill=None, unit=UNIT, origin=ORIGIN, shape=SHAPE) -> SceneVolumes:
     """One scene volume, solid where ``fill(x, y, z)`` holds on the voxel centres (world m)."""
     if fill is None:
-        return PackedVolumes.from_dense([np.zeros(shape, dtype=bool)], [origin], [unit])
+        return SceneVolumes.from_dense([np.zeros(shape, dtype=bool)], [origin], [unit])
     axes = [origin[a] + (np.arange(shape[a]) + 0.5) * unit for a in range(3)]
     x, y, z = np.meshgrid(*axes, indexing="ij")
-    return PackedVolumes.from_dense([np.asarray(fill(x, y, z), dtype=bool)], [origin], [unit])
+    return SceneVolumes.from_dense([np.asarray(fill(x, y, z), dtype=bool)], [origin], [unit])
 
 
 def frame(b: int = 1, heading: float = math.pi / 2, origin=(0.0, 0.0)) -> torch.Tensor:
@@ -105,12 +103,11 @@ def coarsened(volume: np.ndarray, f: int) -> np.ndarray:
     return padded.reshape(x // f, f, y // f, f, z // f, f).all(axis=(1, 3, 5))
 
 
-def brute_force_field(volumes: PackedVolumes, x, fr, dp, direction="projection") -> torch.Tensor:
+def brute_force_field(volumes: SceneVolumes, x, fr, dp, direction="projection") -> torch.Tensor:
     """The field at one step summed over every solid voxel of the volume (no columns), float64."""
-    dense = volumes.unpacked()
     shape = [int(s) for s in volumes.shapes[0]]
     padded = [s + 2 for s in shape]
-    solid = dense.solid[: padded[0] * padded[1] * padded[2]].view(*padded)[1:-1, 1:-1, 1:-1]
+    solid = volumes.solid[: padded[0] * padded[1] * padded[2]].view(*padded)[1:-1, 1:-1, 1:-1]
     centres = volumes.origins[0] + (solid.nonzero().double() + 0.5) * volumes.units[0]  # [N, 3] world
     origin = torch.tensor([float(fr[0]), float(fr[1]), 0.0], dtype=torch.float64)
     canonical = to_canonical(centres[None], origin[None], fr[2:3].double())[0]
@@ -139,8 +136,8 @@ def test_scene_lookups_points_columns_and_outside():
     shape = (9, 7, 11)
     volume = gen.random(shape) < 0.4
     origin, unit = np.array([0.3, -0.2, -0.1]), 0.05
-    packed = PackedVolumes.from_dense([np.zeros((2, 3, 4), bool), volume], [origin - 1, origin], [0.04, unit])
-    for source in (packed, packed.unpacked()):
+    packed = SceneVolumes.from_dense([np.zeros((2, 3, 4), bool), volume], [origin - 1, origin], [0.04, unit])
+    for source in (packed, pickle.loads(pickle.dumps(packed))):
         s = SceneVolumes.of(source)
         assert SceneVolumes.of(source) is s and SceneVolumes.of(s) is s  # prepared once per object
         ijk = torch.as_tensor(np.stack(np.meshgrid(*[np.arange(-2, n + 2) for n in shape], indexing="ij"), -1)
@@ -196,8 +193,8 @@ def test_columns_sum_exactly_the_scene_voxels(direction, field_unit):
                                              axis=-1) < 0.15 ** 2) | (z < 0.0))
     seen = volumes  # what the field sees
     if field_unit:
-        fine = volumes.unpacked().solid.view(*(n + 2 for n in SHAPE))[1:-1, 1:-1, 1:-1].numpy()
-        seen = PackedVolumes.from_dense([coarsened(fine, 2)], [ORIGIN], [2 * UNIT])
+        fine = volumes.solid.view(*(n + 2 for n in SHAPE))[1:-1, 1:-1, 1:-1].numpy()
+        seen = SceneVolumes.from_dense([coarsened(fine, 2)], [ORIGIN], [2 * UNIT])
     x = state(0.12)
     for heading, origin, dp in [(0.3, (0.05, -0.02), (0.05, 0.1)), (2.2, (-0.1, 0.1), (-0.08, 0.02)),
                                 (-1.0, (0.13, 0.07), (0.0, -0.12)), (math.pi / 2, (0.0, 0.0), (0.1, 0.1))]:
@@ -315,7 +312,7 @@ def test_head_on_into_a_dense_obstacle_stops_without_reversing():
     assert 0 <= after[1] < 1e-6 and abs(after[0]) < 1e-6  # never reversed: halted
 
 
-def box_room(half: float = 0.3) -> PackedVolumes:
+def box_room(half: float = 0.3) -> SceneVolumes:
     """Solid everywhere but ``|x|, |y| < half`` (and a floor)."""
     return scene(lambda x, y, z: (np.abs(x) > half) | (np.abs(y) > half) | (z < 0))
 
@@ -354,7 +351,7 @@ def test_regulate_batch_of_256_mixed_volumes_and_units():
     rng = np.random.default_rng(2)
     fine = [rng.random((60, 60, 40)) < 0.3, rng.random((50, 70, 40)) < 0.1]
     coarse = rng.random((30, 30, 20)) < 0.2
-    volumes = PackedVolumes.from_dense(fine + [coarse], [(-1.2, -1.2, -0.04), (-1.0, -1.4, -0.04),
+    volumes = SceneVolumes.from_dense(fine + [coarse], [(-1.2, -1.2, -0.04), (-1.0, -1.4, -0.04),
                                                          (-1.2, -1.2, -0.08)], [0.04, 0.04, 0.08])
     b = 256
     index = torch.randint(0, 3, (b,), generator=gen)
@@ -386,7 +383,7 @@ def test_coarsening_frees_a_block_with_any_free_voxel():
     volume[4, 2, 0] = False  # the tail block (2, 1, 0) along x (voxels 4 x 2..3 x 0..1) has one free voxel
     volume[3, 3, 2] = False  # the tail block (1, 1, 1) along z (voxels 2..3 x 2..3 x 2) has one free voxel
     origin = (0.3, -0.2, -0.04)
-    packed = PackedVolumes.from_dense([volume, np.zeros((2, 2, 2), dtype=bool)], [origin, (0.0, 0.0, 0.0)],
+    packed = SceneVolumes.from_dense([volume, np.zeros((2, 2, 2), dtype=bool)], [origin, (0.0, 0.0, 0.0)],
                                       [0.04, 0.08])
     coarse = SceneVolumes.of(packed, 0.08)
     assert coarse.shapes.tolist() == [[3, 2, 2], [2, 2, 2]]  # the 8 cm volume is left as it is
@@ -411,7 +408,7 @@ def test_coarsening_frees_a_block_with_any_free_voxel():
     rng = np.random.default_rng(5)
     shapes = [(7, 8, 9), (10, 10, 10), (5, 3, 1), (1, 1, 1), (13, 11, 6)]
     volumes = [rng.random(s) < 0.8 for s in shapes]
-    dense = PackedVolumes.from_dense(volumes, [(0.1 * i, 0, 0) for i in range(5)], [0.04] * 5).unpacked()
+    dense = SceneVolumes.from_dense(volumes, [(0.1 * i, 0, 0) for i in range(5)], [0.04] * 5)
     for f in (2, 3, 4):
         got = coarsen_volumes(dense, [f, f, f, 1, f])
         for v, volume in enumerate(volumes):
@@ -424,7 +421,7 @@ def test_coarsening_frees_a_block_with_any_free_voxel():
 def test_field_unit_zero_is_the_fine_scene():
     """field_unit 0 (or a factor that rounds to 1) reads the volumes as they are, as before coarsening."""
     rng = np.random.default_rng(6)
-    volumes = PackedVolumes.from_dense([rng.random((60, 60, 40)) < 0.3, rng.random((30, 30, 20)) < 0.2],
+    volumes = SceneVolumes.from_dense([rng.random((60, 60, 40)) < 0.3, rng.random((30, 30, 20)) < 0.2],
                                        [(-1.2, -1.2, -0.04), (-1.2, -1.2, -0.08)], [0.04, 0.08])
     gen = torch.Generator().manual_seed(6)
     b = 64
@@ -466,7 +463,7 @@ def test_nearest_free_voxels_match_brute_force():
     solid = rng.random(shape) < 0.9
     solid[5:19, 5:17, 4:16] |= rng.random((14, 12, 12)) < 0.97  # a nearly solid core: deep points
     origin, unit = np.array([0.2, -0.4, 0.0]), 0.04
-    volumes = SceneVolumes.of(PackedVolumes.from_dense([solid], [origin], [unit]))
+    volumes = SceneVolumes.of(SceneVolumes.from_dense([solid], [origin], [unit]))
     points = torch.as_tensor(origin + rng.uniform(-0.1, np.array(shape) * unit + 0.1, size=(400, 3)))
     ref, found = nearest_free_voxels(volumes, torch.zeros(400, dtype=torch.int64), points)
     free = torch.as_tensor(origin + (np.argwhere(~solid) + 0.5) * unit)  # [F, 3]

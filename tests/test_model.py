@@ -22,8 +22,8 @@ from hoi_controller.config import (
 from hoi_controller.field import shift_basis
 from hoi_controller.losses import reconstruction_terms
 from hoi_controller.model import Controller, Normalizer
-from mob_builder.canonical.occupancy import PackedVolumes
 from mob_builder.canonical.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.volumes import SceneVolumes
 
 TINY = PRESETS["tiny"].model
 
@@ -171,7 +171,7 @@ def box_room(b: int):
     unit, origin = 0.04, np.array([-1.0, -1.0, -0.04])
     centres = [origin[a] + (np.arange(n) + 0.5) * unit for a, n in enumerate((50, 50, 40))]
     x, y, _ = np.meshgrid(*centres, indexing="ij")
-    volumes = PackedVolumes.from_dense([(np.abs(x) > 0.3) | (np.abs(y) > 0.3)], [origin], [unit])
+    volumes = SceneVolumes.from_dense([(np.abs(x) > 0.3) | (np.abs(y) > 0.3)], [origin], [unit])
     frame = torch.tensor([[0.0, 0.0, math.pi / 2, 0.9]]).expand(b, -1)  # canonical axes = world axes
     return frame, volumes, torch.zeros(b, dtype=torch.int64)
 

@@ -9,6 +9,8 @@ inference, so that all of them see the same numbers: metres, z up, 30 FPS stored
 * :mod:`~mob_builder.canonical.features`: the feature layout (state, history, target, goal),
   its version, and :func:`~mob_builder.canonical.features.advance`;
 * :mod:`~mob_builder.canonical.occupancy`: the 25^3 canonical occupancy around the body;
+* :mod:`~mob_builder.canonical.volumes`: the scene volumes (one type) and the voxel-index maths
+  every lookup uses;
 * :mod:`~mob_builder.canonical.windows`: training windows of a stored sequence (compute only; stored by
   :mod:`mob_builder.store.windows`).
 """

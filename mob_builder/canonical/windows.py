@@ -11,13 +11,14 @@ import numpy as np
 import torch
 
 from mob_builder.canonical.features import run_features_np
-from mob_builder.canonical.occupancy import PackedVolumes, canonical_occupancy, pack_occupancy
+from mob_builder.canonical.occupancy import canonical_occupancy, pack_occupancy
+from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.conventions import CONTROLLER_STRIDE
 
 MIN_RUN_STEPS = 5  # two of history, one window, two of targets
 
 
-def sequence_windows(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarray, volume: PackedVolumes,
+def sequence_windows(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarray, volume: SceneVolumes,
                      soft_contacts: bool = False) -> dict[str, np.ndarray]:
     """Windows of one sequence (30 FPS ``joints [T, 22, 3]``, ``poses [T, 52, 3]``), all phases.
 
@@ -28,7 +29,6 @@ def sequence_windows(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarra
     parts: dict[str, list] = {k: [] for k in ("x", "h", "y", "goal_world", "frame", "occupancy", "frame_index",
                                               "phase", "step")}
     runs = []
-    dense = volume.unpacked()
     total = 0
     for phase in range(CONTROLLER_STRIDE):
         index = np.arange(phase, joints.shape[0], CONTROLLER_STRIDE)
@@ -38,7 +38,7 @@ def sequence_windows(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarra
         steps = f["step"]
         root = torch.as_tensor(joints[index[steps], 0], dtype=torch.float32)
         heading = torch.as_tensor(f["frame"][:, 2], dtype=torch.float32)
-        occ = canonical_occupancy(dense, torch.zeros(len(steps), dtype=torch.int64), root, heading)
+        occ = canonical_occupancy(volume, torch.zeros(len(steps), dtype=torch.int64), root, heading)
         for key in ("x", "h", "y", "goal_world", "frame"):
             parts[key].append(f[key])
         parts["occupancy"].append(pack_occupancy(occ))

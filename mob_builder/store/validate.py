@@ -422,11 +422,13 @@ def _check_shard(root, entry: dict, deep: bool, seen: _Seen) -> list[Problem]:
         if bool(table["mirrored"][i]):
             seen.mirror_links.append((sid, str(table["mirror_of"][i])))
     if deep and "joints" in frames and bits is not None and not any(p.level == "error" for p in problems):
+        from mob_builder.canonical.volumes import voxel_index
+
         for i in range(count):
             shape = tuple(int(v) for v in shapes[i])
             scene = unpack_volume(bits[volume_bytes(table, i)], shape)
             joints = frames["joints"][frame_rows(table, i)].reshape(-1, 3)
-            index = np.floor((joints - table["occ_origin"][i]) / table["occ_unit"][i]).astype(np.int64)
+            index = voxel_index(joints, table["occ_origin"][i], table["occ_unit"][i])
             inside = ((index >= 0) & (index < np.array(shape))).all(axis=1)
             free = np.zeros(len(index), dtype=bool)
             free[inside] = ~scene[tuple(index[inside].T)]
@@ -512,7 +514,7 @@ def validate_windows(store: MobStore, deep: bool = True) -> list[Problem]:
 
 def _check_windows(store: MobStore, entry: dict, deep: bool) -> list[Problem]:
     from mob_builder.canonical.features import layout_version_problem
-    from mob_builder.canonical.occupancy import PackedVolumes
+    from mob_builder.canonical.volumes import SceneVolumes
     from mob_builder.canonical.windows import sequence_windows
     from mob_builder.store.windows import windows_group
 
@@ -566,7 +568,7 @@ def _check_windows(store: MobStore, entry: dict, deep: bool) -> list[Problem]:
             seq = store.read(name, row)
         except Exception:
             return problems  # the shard check names the motion array that cannot be read
-        volume = PackedVolumes.from_dense([seq.scene], [seq.grid.origin], [seq.grid.unit])
+        volume = SceneVolumes.from_dense([seq.scene], [seq.grid.origin], [seq.grid.unit])
         fresh = sequence_windows(seq.joints, seq.poses, table["foot_rest_height"][row], volume,
                                  meta.get("contact_rule") == "soft")
         mine = rows == row

@@ -32,7 +32,8 @@ import zarr
 from zarr.core.sync import sync
 
 from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
-from mob_builder.canonical.occupancy import CELL_SIZE, CELLS, PACKED_BYTES, PackedVolumes
+from mob_builder.canonical.occupancy import CELL_SIZE, CELLS, PACKED_BYTES
+from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.canonical.windows import sequence_windows
 from mob_builder.errors import StoreError
 from mob_builder.store.reader import frame_rows, volume_bytes
@@ -161,8 +162,8 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
     offset = 0
     for row in range(len(table["frame_offset"])):
         rows = frame_rows(table, row)
-        volume = PackedVolumes.from_numpy(bits[volume_bytes(table, row)], [0], [table["occ_shape"][row]],
-                                          [table["occ_origin"][row]], [table["occ_unit"][row]])
+        volume = SceneVolumes.from_numpy(bits[volume_bytes(table, row)], [0], [table["occ_shape"][row]],
+                                         [table["occ_origin"][row]], [table["occ_unit"][row]])
         w = sequence_windows(joints_all[rows], poses_all[rows], table["foot_rest_height"][row], volume, soft_contacts)
         if not w["runs"]:
             continue

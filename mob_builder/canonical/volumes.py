@@ -1,0 +1,376 @@
+"""Scene volumes: the store's voxel volumes (True = solid) and every lookup into them.
+
+A scene volume of shape ``(X, Y, Z)``, origin ``o`` (m, world, the min corner of voxel 0) and
+unit ``u`` (m, the voxel edge) covers ``o + [0, X u) x [0, Y u) x [0, Z u)``: voxel ``(i, j, k)``
+spans ``o + [i, i + 1) u`` along x (and so on), its centre is ``o + (i + 0.5) u``. Point to voxel
+is :func:`voxel_index` (``floor((p - o) / u)``, numpy or torch), the one definition the
+voxelizer, the validator, canonical occupancy, the field and the losses use. **Everything
+outside a volume is solid**: the edge of the known world is a wall (authors' code).
+
+:class:`SceneVolumes` holds a batch of ``V`` volumes as the store keeps them, bit-packed
+(``np.packbits`` of each C-order volume), which is also what the loader ships in its batches
+(five tensors through shared memory). Lookups read forms prepared on first use and kept **on
+the instance**, so every step of a rollout, the field, the losses and canonical occupancy
+share one preparation per batch and it is freed with the batch:
+
+* ``solid [N]`` bool and ``starts [V]`` int64: each volume unpacked, padded by one solid voxel
+  on every side and concatenated; voxel ``(i, j, k)`` is padded voxel ``(i + 1, j + 1, k + 1)``.
+  A lookup clamps any index onto that border (:func:`padded_index`), so outside reads solid
+  without a bounds test;
+* ``column_prefix [N]``: per padded voxel, the solid voxels at or below it in its z column
+  (two lookups count a column's solid voxels in any band, :meth:`SceneVolumes.column_counts`);
+* :meth:`SceneVolumes.of` ``(volumes, unit)``: the volumes coarsened to ``unit`` (what the
+  field reads), one per factor set.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+_PACKED_FIELDS = ("bits", "offsets", "shapes", "origins", "units")
+
+
+# --- voxel index maths (the one definition) -----------------------------------------------------
+
+
+def grid_coordinates(points, origin, unit, by_reciprocal: bool = False):
+    """``(points - origin) / unit``: positions in voxels (voxel ``i`` spans ``[i, i + 1)``).
+
+    numpy arrays or torch tensors that broadcast (points ``[..., 3]`` m, origin ``[..., 3]`` m,
+    unit m); computed in the inputs' precision. ``by_reciprocal``: multiply by ``1 / unit``
+    instead (the voxelizer, float32): the two round differently for points on or within a
+    float32 rounding of a voxel face, and the stored volumes were made this way, so rebuilding
+    a store reproduces them bit for bit.
+    """
+    if by_reciprocal:
+        return (points - origin) * (1.0 / unit)
+    return (points - origin) / unit
+
+
+def voxel_index(points, origin, unit, by_reciprocal: bool = False):
+    """Voxel ``[..., 3]`` int64 holding each point: ``floor((points - origin) / unit)``, any range.
+
+    numpy in, numpy out; torch in, torch out (as :func:`grid_coordinates`).
+    """
+    coordinates = grid_coordinates(points, origin, unit, by_reciprocal)
+    if isinstance(coordinates, torch.Tensor):
+        return torch.floor(coordinates).to(torch.int64)
+    return np.floor(coordinates).astype(np.int64)
+
+
+def padded_strides(shapes: torch.Tensor) -> torch.Tensor:
+    """Element strides ``[..., 3]`` int64 of the padded C-order volumes of unpadded ``shapes [..., 3]``."""
+    padded = shapes + 2
+    return torch.stack([padded[..., 1] * padded[..., 2], padded[..., 2], torch.ones_like(padded[..., 2])], dim=-1)
+
+
+def padded_column(i: torch.Tensor, j: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+    """Flat index of the bottom (border) element of padded column ``(i, j)``; add a padded height.
+
+    i, j int64 voxel indices in any range (clamped onto the solid border); shapes ``[..., 3]``
+    (unpadded) and starts ``[...]`` of the volumes each index reads, broadcasting with ``i, j``.
+    """
+    stride = padded_strides(shapes)
+    i = torch.minimum((i + 1).clamp(min=0), shapes[..., 0] + 1)
+    j = torch.minimum((j + 1).clamp(min=0), shapes[..., 1] + 1)
+    return i * stride[..., 0] + j * stride[..., 1] + starts
+
+
+def padded_height(k: torch.Tensor, height: torch.Tensor) -> torch.Tensor:
+    """Padded height of voxel height ``k`` (any range, clamped onto the border) in columns of ``height`` voxels."""
+    return torch.minimum((k + 1).clamp(min=0), height + 1)
+
+
+def padded_index(ijk: torch.Tensor, shapes: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+    """Flat index ``[...]`` into the concatenated padded volumes of voxels ``ijk [..., 3]`` (any range).
+
+    shapes ``[..., 3]`` (unpadded) and starts ``[...]`` broadcast with ``ijk``'s leading dims; an
+    index outside its volume lands on the solid border.
+    """
+    column = padded_column(ijk[..., 0], ijk[..., 1], shapes, starts)
+    return column + padded_height(ijk[..., 2], shapes[..., 2])
+
+
+def unpack_bits(packed: torch.Tensor, count: int) -> torch.Tensor:
+    """``[..., n]`` uint8 (``np.packbits`` order, most significant bit first) -> ``[..., count]`` bool."""
+    shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=packed.device)
+    return ((packed[..., :, None] >> shifts) & 1).flatten(-2)[..., :count].bool()
+
+
+# --- the volumes --------------------------------------------------------------------------------
+
+
+class SceneVolumes:
+    """A batch of ``V`` scene volumes (True = solid), possibly of different shapes and units.
+
+    As stored: ``bits [M]`` uint8, all volumes bit-packed and concatenated; ``offsets [V]``
+    int64 byte offset of each; ``shapes [V, 3]`` int64; ``origins [V, 3]`` float64 (m, world,
+    min corner of voxel 0); ``units [V]`` float64 (m). All on one device. Volumes coarsened by
+    :meth:`of` have no packed form (``bits`` and ``offsets`` are None) and hold their padded
+    dense form from the start.
+
+    Prepared on first use and kept on the instance (see the module docstring): :attr:`solid`,
+    :attr:`starts`, :attr:`column_prefix` and the coarsened volumes of :meth:`of`. Copies made
+    by :meth:`to`, :meth:`pin_memory` or pickling carry the stored form only.
+    """
+
+    def __init__(self, bits: torch.Tensor | None, offsets: torch.Tensor | None, shapes: torch.Tensor,
+                 origins: torch.Tensor, units: torch.Tensor) -> None:
+        self.bits, self.offsets, self.shapes, self.origins, self.units = bits, offsets, shapes, origins, units
+        self._solid: torch.Tensor | None = None
+        self._starts: torch.Tensor | None = None
+        self._prefix: torch.Tensor | None = None
+        self._coarse: dict[tuple[int, ...], SceneVolumes] = {}
+
+    # -- making and moving ----------------------------------------------------------------
+
+    @classmethod
+    def from_numpy(cls, bits: np.ndarray, offsets, shapes, origins, units, device=None) -> SceneVolumes:
+        """From the store's columns: packed ``bits``, byte ``offsets [V]``, ``shapes [V, 3]``,
+        ``origins [V, 3]`` (m), ``units [V]`` (m)."""
+        def t(a, dtype):
+            return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
+
+        return cls(t(bits, torch.uint8), t(offsets, torch.int64).reshape(-1), t(shapes, torch.int64).reshape(-1, 3),
+                   t(origins, torch.float64).reshape(-1, 3), t(units, torch.float64).reshape(-1))
+
+    @classmethod
+    def from_dense(cls, volumes: list[np.ndarray], origins, units, device=None) -> SceneVolumes:
+        """From boolean volumes ``[X, Y, Z]`` (True = solid), packed as the store packs them."""
+        packed = [np.packbits(np.asarray(v, dtype=bool).reshape(-1)) for v in volumes]
+        sizes = np.array([p.size for p in packed], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        return cls.from_numpy(np.concatenate(packed), offsets, [v.shape for v in volumes], origins, units, device)
+
+    @classmethod
+    def _padded(cls, solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tensor, origins: torch.Tensor,
+                units: torch.Tensor) -> SceneVolumes:
+        """Volumes given in their padded dense form only (coarsened volumes)."""
+        volumes = cls(None, None, shapes, origins, units)
+        volumes._solid, volumes._starts = solid, starts
+        return volumes
+
+    def _map(self, move) -> SceneVolumes:
+        if self.bits is None:
+            return SceneVolumes._padded(*(move(t) for t in (self._solid, self._starts, self.shapes, self.origins,
+                                                             self.units)))
+        return SceneVolumes(*(move(getattr(self, f)) for f in _PACKED_FIELDS))
+
+    def to(self, device) -> SceneVolumes:
+        """On ``device`` (this object, preparations included, when already there)."""
+        if all(t.device == torch.device(device) for t in (self.shapes, self.origins, self.units)):
+            return self
+        return self._map(lambda t: t.to(device))
+
+    def pin_memory(self) -> SceneVolumes:
+        """Page-locked copy (``DataLoader(pin_memory=True)`` calls this on batch members)."""
+        return self._map(lambda t: t.pin_memory())
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__, _prefix=None, _coarse={})
+        if self.bits is not None:  # the packed form is enough: leave the dense one out of the pickle
+            state.update(_solid=None, _starts=None)
+        return state
+
+    def __len__(self) -> int:
+        return int(self.shapes.shape[0])
+
+    @property
+    def device(self) -> torch.device:
+        return self.shapes.device
+
+    # -- prepared forms --------------------------------------------------------------------
+
+    @property
+    def solid(self) -> torch.Tensor:
+        """``[N]`` bool: the volumes unpacked, padded by one solid voxel per side, concatenated."""
+        if self._solid is None:
+            self._unpack()
+        return self._solid
+
+    @property
+    def starts(self) -> torch.Tensor:
+        """``[V]`` int64: first element of each padded volume in :attr:`solid`."""
+        if self._starts is None:
+            self._unpack()
+        return self._starts
+
+    @property
+    def column_prefix(self) -> torch.Tensor:
+        """``[N]`` (uint8, or a wider integer for columns over 255 voxels), laid out as :attr:`solid`:
+        per padded voxel, the solid voxels at or below it in its padded column."""
+        if self._prefix is None:
+            self._prefix = _column_prefix(self.solid, self.starts, self.shapes)
+        return self._prefix
+
+    def _unpack(self) -> None:
+        parts, starts, total = [], [], 0
+        for v in range(len(self)):
+            shape = [int(n) for n in self.shapes[v]]
+            count = shape[0] * shape[1] * shape[2]
+            start = int(self.offsets[v])
+            volume = unpack_bits(self.bits[start:start + (count + 7) // 8], count).view(shape)
+            padded = torch.nn.functional.pad(volume[None, None].to(torch.uint8), (1, 1, 1, 1, 1, 1), value=1)
+            parts.append(padded.flatten().bool())
+            starts.append(total)
+            total += parts[-1].numel()
+        empty = torch.zeros(0, dtype=torch.bool, device=self.device)
+        self._solid = torch.cat(parts) if parts else empty
+        self._starts = torch.tensor(starts, dtype=torch.int64, device=self.device)
+
+    @classmethod
+    def of(cls, volumes: SceneVolumes, unit: float = 0.0) -> SceneVolumes:
+        """``volumes`` as seen at ``unit`` (m; 0 = each volume's own unit): coarsened, kept on ``volumes``.
+
+        With ``unit > 0`` each volume of edge ``u`` is coarsened by the integer factor
+        ``f = round(unit / u)`` (:func:`coarsen_volumes`; ``f <= 1``: unchanged), so its voxels
+        are ``f u`` (``unit`` itself where it is a multiple of ``u``). Where no volume needs
+        coarsening, ``volumes`` itself is returned; otherwise one coarsened object per factor
+        set, made on first use and kept on ``volumes`` (the field reads it every rollout step).
+        """
+        if not isinstance(volumes, cls):
+            raise TypeError(f"expected SceneVolumes, got {type(volumes).__name__}")
+        factors = coarsening_factors(volumes.units, unit)
+        if not any(f > 1 for f in factors):
+            return volumes
+        coarse = volumes._coarse.get(factors)
+        if coarse is None:
+            coarse = volumes._coarse[factors] = coarsen_volumes(volumes, factors)
+        return coarse
+
+    # -- lookups ---------------------------------------------------------------------------
+
+    def voxel_index(self, volume_index: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Voxel ``[B, ..., 3]`` int64 (any range) holding world ``points [B, ..., 3]`` (m) of
+        volumes ``volume_index [B]`` (float64, :func:`voxel_index`)."""
+        lead = (-1,) + (1,) * (points.dim() - 2)
+        origin = self.origins[volume_index].reshape(*lead, 3)
+        unit = self.units[volume_index].reshape(*lead, 1)
+        return voxel_index(points.detach().to(torch.float64), origin, unit)
+
+    def voxel_centres(self, volume_index: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
+        """World centres ``[B, ..., 3]`` float64 (m) of voxels ``ijk [B, ..., 3]``."""
+        lead = (-1,) + (1,) * (ijk.dim() - 2)
+        origin = self.origins[volume_index].reshape(*lead, 3)
+        unit = self.units[volume_index].reshape(*lead, 1)
+        return origin + (ijk.to(torch.float64) + 0.5) * unit
+
+    def solid_voxels(self, volume_index: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
+        """Solid flags ``[B, ...]`` of voxels ``ijk [B, ..., 3]`` (any range; outside = solid)."""
+        lead = (-1,) + (1,) * (ijk.dim() - 2)
+        shapes = self.shapes[volume_index].reshape(*lead, 3)
+        return self.solid[padded_index(ijk, shapes, self.starts[volume_index].reshape(lead))]
+
+    def solid_at(self, volume_index: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Solid flags ``[B, ...]`` at world ``points [B, ..., 3]`` (m; outside a volume = solid)."""
+        return self.solid_voxels(volume_index, self.voxel_index(volume_index, points))
+
+    def lattice_solid(self, volume_index: torch.Tensor, ixy: torch.Tensor, iz: torch.Tensor) -> torch.Tensor:
+        """Solid flags ``[b, L, L, L]`` of the voxels ``(ixy, iz)`` (any range; outside = solid).
+
+        A separable lattice: ``ixy [b, L, L, 2]`` horizontal voxel indices, ``iz [b, L]`` heights,
+        of volumes ``volume_index [b]`` (canonical occupancy's test points).
+        """
+        shapes = self.shapes[volume_index]  # [b, 3]
+        column = padded_column(ixy[..., 0], ixy[..., 1], shapes[:, None, None, :],
+                               self.starts[volume_index][:, None, None])  # [b, L, L]
+        height = padded_height(iz, shapes[:, 2:3])  # [b, L]
+        return self.solid[column[..., None] + height[:, None, None, :]]
+
+    def column_counts(self, volume_index: torch.Tensor, ixy: torch.Tensor, k_low: torch.Tensor,
+                      k_high: torch.Tensor) -> torch.Tensor:
+        """Solid voxels ``[B, C]`` int64 with ``k_low <= k <= k_high`` in columns ``ixy [B, C, 2]``.
+
+        ``k_low``, ``k_high`` ``[B]`` int64 (any range; empty when ``k_high < k_low``); voxels
+        outside the volume count as solid. Two prefix lookups per column.
+        """
+        shapes = self.shapes[volume_index]  # [B, 3]
+        base = padded_column(ixy[..., 0], ixy[..., 1], shapes[:, None, :], self.starts[volume_index][:, None])
+        height = shapes[:, 2] + 2  # padded column length
+        low, high = k_low + 1, k_high + 2  # padded, high exclusive
+        lo = torch.minimum(low.clamp(min=0), height)  # [B] within the padded column
+        hi = torch.maximum(torch.minimum(high.clamp(min=0), height), lo)
+        # solid voxels at padded heights [lo, hi) = prefix[hi - 1] - prefix[lo - 1] (prefix[-1] = 0)
+        prefix = self.column_prefix
+        top = prefix[base + (hi - 1).clamp(min=0)[:, None]].to(torch.int64)
+        bottom = prefix[base + (lo - 1).clamp(min=0)[:, None]].to(torch.int64)
+        inside = torch.where((hi > 0)[:, None], top, 0) - torch.where((lo > 0)[:, None], bottom, 0)
+        beyond = (high - low).clamp(min=0) - (hi - lo)  # [B] band voxels above or below the volume
+        return inside + beyond[:, None]
+
+
+def _column_prefix(solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tensor) -> torch.Tensor:
+    """Per padded voxel, the solid voxels at or below it in its padded column (a cumulative sum along z)."""
+    height = int(shapes[:, 2].max()) + 2 if shapes.numel() else 1  # longest padded column
+    dtype = torch.uint8 if height <= 255 else torch.int16 if height <= 32767 else torch.int32
+    prefix = torch.empty(solid.shape, dtype=dtype, device=solid.device)
+    cells = solid.view(torch.uint8) if dtype == torch.uint8 else solid
+    for start, shape in zip(starts.tolist(), (shapes + 2).tolist()):
+        count = shape[0] * shape[1] * shape[2]
+        torch.cumsum(cells[start:start + count].view(-1, shape[2]), dim=1, dtype=dtype,
+                     out=prefix[start:start + count].view(-1, shape[2]))
+    return prefix
+
+
+# --- coarsening ---------------------------------------------------------------------------------
+
+
+def coarsening_factors(units: torch.Tensor, unit: float) -> tuple[int, ...]:
+    """Per volume of edge ``units [V]`` (m), the integer factor ``round(unit / u)`` (at least 1; all 1 for ``unit = 0``)."""
+    if not unit or unit <= 0:
+        return (1,) * int(units.numel())
+    return tuple(max(1, math.floor(unit / u + 0.5)) for u in units.tolist())
+
+
+def coarsen_volumes(volumes: SceneVolumes, factors: tuple[int, ...] | list[int]) -> SceneVolumes:
+    """The volumes coarsened by an integer factor each: a coarse voxel is solid only where all its voxels are.
+
+    Volume ``v`` of shape ``(X, Y, Z)``, edge ``u`` and origin ``o`` becomes
+    ``ceil((X, Y, Z) / f)`` voxels of edge ``f u``, same origin: coarse voxel ``(I, J, K)`` is the
+    block of voxels ``f I .. f I + f - 1`` (and so on), anchored at voxel ``(0, 0, 0)``, and it is
+    **free if any of its voxels is free** (solid = AND over the block), as the authors' 8 cm
+    grid would see a 4 cm scene. The last block along an axis may stick out of the volume
+    (``X`` not a multiple of ``f``); its missing voxels count as solid for the AND, i.e. it is
+    solid only where its existing voxels all are (so a coarse voxel extends the free space of
+    the volume's last voxels up to ``f - 1`` voxels past its edge, which outside the volume
+    would otherwise count as solid). ``f = 1`` keeps a volume as it is. Vectorised: per
+    volume and axis, ``f`` strided gathers and ANDs (no loop over voxels). The result holds
+    the padded dense form only.
+    """
+    factors = [int(f) for f in factors]
+    fine_solid = volumes.solid
+    device = fine_solid.device
+    fine = volumes.shapes.tolist()
+    coarse = [[-(-n // f) for n in shape] for shape, f in zip(fine, factors)]  # ceil
+    sizes = [(a + 2) * (b + 2) * (c + 2) for a, b, c in coarse]
+    starts = [0]
+    for size in sizes[:-1]:
+        starts.append(starts[-1] + size)
+    solid = torch.ones(sum(sizes), dtype=torch.bool, device=device)
+    for v, (f, start, (x, y, z), (cx, cy, cz)) in enumerate(zip(factors, volumes.starts.tolist(), fine, coarse)):
+        source = fine_solid[start:start + (x + 2) * (y + 2) * (z + 2)].view(x + 2, y + 2, z + 2)
+        target = solid[starts[v]:starts[v] + sizes[v]].view(cx + 2, cy + 2, cz + 2)[1:-1, 1:-1, 1:-1]
+        if f == 1:
+            target.copy_(source[1:-1, 1:-1, 1:-1])
+            continue
+        # AND of the f voxels of each block, one axis at a time (strided gathers of the padded
+        # volume, padded index 1 + i for voxel i): past the last voxel the solid border (clamped
+        # index) stands in for the missing voxels, so the tail block is the AND of those it has
+        out = source
+        for axis, (n, c) in enumerate(((x, cx), (y, cy), (z, cz))):
+            part = None
+            for k in range(f):
+                if f * c + k - f + 1 <= n + 1:  # the last block's voxel k lies in the padded volume: a view
+                    picked = out.narrow(axis, 1 + k, f * (c - 1) + 1)[(slice(None),) * axis + (slice(None, None, f),)]
+                else:
+                    picked = out.index_select(axis, (1 + k + f * torch.arange(c, device=device)).clamp(max=n + 1))
+                part = picked.clone() if part is None else part.logical_and_(picked)
+            out = part
+        target.copy_(out)
+    units = volumes.units * torch.tensor(factors, dtype=volumes.units.dtype, device=volumes.units.device)
+    shapes = torch.tensor(coarse, dtype=torch.int64, device=volumes.shapes.device).reshape(-1, 3)
+    return SceneVolumes._padded(solid, torch.tensor(starts, dtype=torch.int64, device=device)[:len(sizes)], shapes,
+                                volumes.origins, units)

@@ -1,0 +1,143 @@
+"""Scene volumes (mob_builder.canonical.volumes): one type, one voxel-index definition, preparations kept
+on the instance and shared by everything that reads a batch."""
+
+from __future__ import annotations
+
+import gc
+import pickle
+import weakref
+
+import numpy as np
+import pytest
+import torch
+
+from hoi_controller.config import load_config
+from hoi_controller.model import Controller
+from hoi_controller.train import rollout_losses
+from mob_builder.canonical import volumes as volumes_module
+from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.volumes import SceneVolumes, padded_index, voxel_index
+from mob_builder.grid import VoxelGrid
+from mob_builder.voxelize import MotionVoxelizer
+
+
+def random_volumes(seed: int = 0) -> tuple[list[np.ndarray], list, list]:
+    rng = np.random.default_rng(seed)
+    shapes = [(9, 7, 11), (5, 6, 4)]
+    dense = [rng.random(s) < 0.4 for s in shapes]
+    return dense, [(0.3, -0.2, -0.1), (-1.0, 0.5, 0.0)], [0.05, 0.04]
+
+
+def points_on_and_near_voxel_faces(origin, unit, shape, seed: int) -> np.ndarray:
+    """World points [P, 3]: random ones, ones exactly on voxel faces (in float64), and ones just
+    beside them, inside and around the volume."""
+    rng = np.random.default_rng(seed)
+    k = rng.integers(-2, np.array(shape) + 2, size=(300, 3)).astype(np.float64)
+    faces = np.asarray(origin) + k * unit
+    nudged = faces + rng.choice([-1e-9, 1e-9], size=faces.shape)
+    free = np.asarray(origin) + rng.uniform(-2, np.array(shape) + 2, size=(300, 3)) * unit
+    return np.concatenate([faces, nudged, free])
+
+
+def test_voxel_index_is_one_definition_for_numpy_torch_and_the_lookups():
+    dense, origins, units = random_volumes()
+    volumes = SceneVolumes.from_dense(dense, origins, units)
+    for v in range(2):
+        points = points_on_and_near_voxel_faces(origins[v], units[v], dense[v].shape, seed=v)
+        ijk = voxel_index(points, np.asarray(origins[v]), units[v])
+        assert ijk.dtype == np.int64
+        np.testing.assert_array_equal(ijk, np.floor((points - np.asarray(origins[v])) / units[v]))
+        as_torch = voxel_index(torch.as_tensor(points), torch.tensor(origins[v], dtype=torch.float64), units[v])
+        np.testing.assert_array_equal(as_torch.numpy(), ijk)
+        # the batch lookups use it: solid where the voxel is, outside the volume = solid
+        inside = ((ijk >= 0) & (ijk < np.array(dense[v].shape))).all(-1)
+        expected = np.ones(len(points), dtype=bool)
+        expected[inside] = dense[v][tuple(ijk[inside].T)]
+        index = torch.full((1,), v, dtype=torch.int64)
+        got = volumes.solid_at(index, torch.as_tensor(points)[None])[0]
+        np.testing.assert_array_equal(got.numpy(), expected)
+        flat = padded_index(torch.as_tensor(ijk), volumes.shapes[v], volumes.starts[v])
+        np.testing.assert_array_equal(volumes.solid[flat].numpy(), expected)
+
+
+def test_the_voxelizer_marks_the_voxel_that_voxel_index_names():
+    """A vertex marks exactly the voxel :func:`voxel_index` gives for it, in the voxelizer's
+    float32 by-reciprocal rounding: vertices on voxel faces land where they did in stores built
+    before (division would move some of them to the neighbouring voxel)."""
+    grid = VoxelGrid((0.12, -0.4, -0.04), 0.04, (30, 30, 30))
+    rng = np.random.default_rng(4)
+    lattice = np.asarray(grid.origin) + rng.integers(0, 30, size=(4000, 3)) * grid.unit  # on voxel faces
+    vertices = np.concatenate([lattice, np.asarray(grid.origin) + rng.uniform(0, 30, (4000, 3)) * grid.unit])
+    vertices = torch.as_tensor(vertices.astype(np.float32))
+    origin = torch.tensor(grid.origin, dtype=torch.float32)
+    vox = MotionVoxelizer(grid, np.zeros((0, 3), dtype=np.int64), fill=False)
+    vox.add(vertices[None])
+    ijk = voxel_index(vertices, origin, grid.unit, by_reciprocal=True).numpy()
+    assert (ijk != voxel_index(vertices, origin, grid.unit).numpy()).any()  # the two roundings differ here
+    inside = ((ijk >= 0) & (ijk < np.array(grid.shape))).all(-1)
+    expected = np.zeros(grid.shape, dtype=bool)
+    expected[tuple(ijk[inside].T)] = True
+    np.testing.assert_array_equal(vox.result(), expected)
+    assert vox.outside_vertices == int((~inside).sum())
+
+
+def test_preparations_live_on_the_instance_and_die_with_it():
+    dense, origins, units = random_volumes(1)
+    volumes = SceneVolumes.from_dense(dense, origins, units)
+    solid, prefix = volumes.solid, volumes.column_prefix
+    assert volumes.solid is solid and volumes.column_prefix is prefix  # made once
+    coarse = SceneVolumes.of(volumes, 0.1)  # factors (2, 3)
+    assert SceneVolumes.of(volumes, 0.1) is coarse and SceneVolumes.of(volumes, 0.0) is volumes
+    assert coarse.bits is None and coarse.units.tolist() == pytest.approx([0.1, 0.12])
+    assert volumes.to("cpu") is volumes  # already there: the preparations stay
+    # copies carry the stored (packed) form only, and prepare again to the same bits
+    copy = pickle.loads(pickle.dumps(volumes))
+    assert copy._solid is None and copy._prefix is None and not copy._coarse
+    assert len(pickle.dumps(volumes)) == len(pickle.dumps(SceneVolumes.from_dense(dense, origins, units)))
+    assert torch.equal(copy.solid, solid) and torch.equal(SceneVolumes.of(copy, 0.1).solid, coarse.solid)
+    # nothing outside the instance holds them: dropping the batch frees them
+    alive = [weakref.ref(t) for t in (solid, prefix, coarse.solid)]
+    del volumes, solid, prefix, coarse
+    gc.collect()
+    assert all(ref() is None for ref in alive)
+    with pytest.raises(TypeError, match="SceneVolumes"):
+        SceneVolumes.of(dense[0])
+
+
+def test_a_rollout_prepares_its_batch_once(monkeypatch):
+    """The K + 1 steps of a rollout (field, penetration loss, re-sampled canonical occupancy) share
+    one unpacking of the batch's volumes and one coarsening, on CPU as on GPU."""
+    counts = {"unpack": 0, "coarsen": 0}
+    unpack, coarsen = SceneVolumes._unpack, volumes_module.coarsen_volumes
+
+    def counting_unpack(self):
+        counts["unpack"] += 1
+        return unpack(self)
+
+    def counting_coarsen(*args):
+        counts["coarsen"] += 1
+        return coarsen(*args)
+
+    monkeypatch.setattr(SceneVolumes, "_unpack", counting_unpack)
+    monkeypatch.setattr(volumes_module, "coarsen_volumes", counting_coarsen)
+    config = load_config(None, ["train.occupancy_mask_prob=0.0"], preset="tiny")
+    torch.manual_seed(0)
+    model = Controller(config.model)
+    b, steps = 6, 3
+    gen = torch.Generator().manual_seed(1)
+    free = np.zeros((60, 60, 60), dtype=bool)
+    free[:, :, :2] = True  # a floor
+    x = torch.zeros(b, steps + 1, STATE_LAYOUT.width)
+    x[..., STATE_LAYOUT["root_position"]] = torch.tensor([0.0, 0.0, 0.9])
+    x[..., STATE_LAYOUT["joint_positions"]] = torch.randn(b, steps + 1, 63, generator=gen) * 0.3
+    batch = {
+        "x": x, "h": torch.zeros(b, steps + 1, 37), "y": torch.zeros(b, steps, TARGET_LAYOUT.width),
+        "frame": torch.tensor([0.0, 0.0, 0.3, 0.9]).expand(b, steps + 1, 4).clone(),
+        "goal_world": torch.zeros(b, 5, 3), "goal_mask": torch.ones(b, 5, dtype=torch.bool),
+        "occupancy": torch.zeros(b, steps + 1, 1954, dtype=torch.uint8),
+        "volumes": SceneVolumes.from_dense([free, free], [(-1.2, -1.2, -0.08)] * 2, [0.04, 0.04]),
+        "volume_index": torch.arange(b) % 2,
+    }
+    terms = rollout_losses(model, batch, config, 1.0, torch.Generator().manual_seed(2))
+    assert torch.isfinite(terms["total"]) and terms["field_speed"] > 0
+    assert counts == {"unpack": 1, "coarsen": 1}
