@@ -93,6 +93,7 @@ from mob_builder.canonical.features import (
     STATE_LAYOUT,
     STEP_SECONDS,
     TARGET_LAYOUT,
+    state_joints,
     world_from_canonical,
 )
 from mob_builder.canonical.occupancy import CELL_SIZE, NUM_CELLS
@@ -101,7 +102,7 @@ from mob_builder.conventions import BODY_JOINT_NAMES
 
 FIELD_UNIT = CELL_SIZE  # m: the scene unit the field sees by default (the authors' 8 cm grid)
 BAND_TOLERANCE = 1e-6  # m: voxel centres this close outside the band's edges count as in it
-_FEET = [BODY_JOINT_NAMES.index("left_foot") - 1, BODY_JOINT_NAMES.index("right_foot") - 1]  # rows of joint_positions
+_FEET = [BODY_JOINT_NAMES.index("left_foot"), BODY_JOINT_NAMES.index("right_foot")]
 
 
 # --- the field ------------------------------------------------------------------------------------
@@ -280,7 +281,7 @@ def _shift_basis() -> torch.Tensor:
 
 def field_anchor(x: torch.Tensor, constants: FieldConstants = FIELD) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Anchor ``[B, 2]`` (feet's horizontal centre, canonical m) and band ``lower, upper [B]`` (m) of states ``x [B, 269]``."""
-    feet = x[:, STATE_LAYOUT["joint_positions"]].reshape(-1, 21, 3)[:, _FEET]  # [B, 2, 3]
+    feet = state_joints(x)[:, _FEET]  # [B, 2, 3]
     lower = torch.clamp(feet[..., 2].amax(dim=1), min=constants.band_floor)  # [B]
     return feet[..., :2].mean(dim=1), lower, lower + constants.band_height
 

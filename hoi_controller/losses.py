@@ -41,7 +41,7 @@ import torch
 
 from hoi_controller.config import LossConfig
 from hoi_controller.field import FieldOutput
-from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, frame_to_world
+from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, frame_to_world, state_joints
 from mob_builder.canonical.volumes import SceneVolumes, grid_coordinates, padded_index, padded_strides
 
 MIN_SPEED = 1e-3  # m/step: below this the field ratio is taken as 0 (authors' code)
@@ -69,9 +69,7 @@ def reconstruction_terms(y_pred: torch.Tensor, y_true: torch.Tensor) -> dict[str
 
 def predicted_joints(y: torch.Tensor) -> torch.Tensor:
     """``[B, 22, 3]`` root + 21 joints of the next state (m, canonical frame of t) from ``y [B, 284]`` (physical)."""
-    state = y[:, TARGET_LAYOUT["next_state"]]
-    root = state[:, STATE_LAYOUT["root_position"]][:, None]  # [B, 1, 3]
-    return torch.cat([root, state[:, STATE_LAYOUT["joint_positions"]].reshape(-1, 21, 3)], dim=1)
+    return state_joints(y[:, TARGET_LAYOUT["next_state"]])
 
 
 PENETRATION_WINDOW = 5  # voxels: nearest-free search radius (0.2 m at 4 cm: an 11^3 window)

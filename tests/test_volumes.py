@@ -15,7 +15,7 @@ from hoi_controller.config import load_config
 from hoi_controller.model import Controller
 from hoi_controller.train import rollout_losses
 from mob_builder.canonical import volumes as volumes_module
-from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT
+from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, state_joints, state_world_joints
 from mob_builder.canonical.volumes import SceneVolumes, padded_index, voxel_index
 from mob_builder.grid import VoxelGrid
 from mob_builder.voxelize import MotionVoxelizer
@@ -102,6 +102,17 @@ def test_preparations_live_on_the_instance_and_die_with_it():
     assert all(ref() is None for ref in alive)
     with pytest.raises(TypeError, match="SceneVolumes"):
         SceneVolumes.of(dense[0])
+
+
+def test_state_joints_is_the_one_decoding_of_a_state():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(3, STATE_LAYOUT.width, generator=gen, dtype=torch.float64)
+    joints = state_joints(x)
+    assert joints.shape == (3, 22, 3)
+    assert torch.equal(joints[:, 0], x[:, STATE_LAYOUT["root_position"]])
+    assert torch.equal(joints[:, 1:].flatten(1), x[:, STATE_LAYOUT["joint_positions"]])
+    frame = torch.tensor([[0.0, 0.0, torch.pi / 2, 0.9]], dtype=torch.float64).expand(3, 4)  # canonical = world axes
+    assert torch.equal(state_world_joints(x, frame), joints)
 
 
 def test_a_rollout_prepares_its_batch_once(monkeypatch):

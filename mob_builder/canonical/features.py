@@ -336,11 +336,16 @@ def frame_to_world(points: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
     return to_world(points, origin, heading)
 
 
+def state_joints(x: torch.Tensor) -> torch.Tensor:
+    """Joints ``[..., 22, 3]`` (m, root first, :data:`BODY_JOINT_NAMES` order) of a state ``x [..., 269]``,
+    in the state's own canonical frame."""
+    p = STATE_LAYOUT.split(x)
+    return torch.cat([p["root_position"][..., None, :], p["joint_positions"].unflatten(-1, (21, 3))], dim=-2)
+
+
 def state_world_joints(x: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
     """World joints ``[..., 22, 3]`` of a state ``x [..., 269]`` seen from ``frame [..., 4]``."""
-    p = STATE_LAYOUT.split(x)
-    local = torch.cat([p["root_position"][..., None, :], p["joint_positions"].unflatten(-1, (21, 3))], dim=-2)
-    return frame_to_world(local, frame)
+    return frame_to_world(state_joints(x), frame)
 
 
 def reframe_state(x: torch.Tensor, frame: torch.Tensor, new_frame: torch.Tensor) -> torch.Tensor:
