@@ -41,7 +41,7 @@ import torch
 
 from hoi_controller.config import LossConfig
 from hoi_controller.field import FieldOutput
-from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, frame_to_world, state_joints
+from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT, frame_root, frame_to_world, state_joints
 from mob_builder.canonical.volumes import SceneVolumes, grid_coordinates, padded_index, padded_strides
 
 MIN_SPEED = 1e-3  # m/step: below this the field ratio is taken as 0 (authors' code)
@@ -168,7 +168,7 @@ def penetration_per_sample(joints: torch.Tensor, frame: torch.Tensor,
     p = world[rows, cols]  # [R, 3], carries the gradient
     ref, found = nearest_free_voxels(scene, vol, p, window)
     # no free voxel within the window: pull toward step t's root with the window's lower bound as depth
-    root = torch.stack([frame[:, 0], frame[:, 1], frame[:, 3]], dim=-1)[rows].to(torch.float64)  # [R, 3]
+    root = frame_root(frame)[rows].to(torch.float64)  # [R, 3]
     toward = root - p.detach().to(torch.float64)
     distance = torch.linalg.vector_norm(toward, dim=-1, keepdim=True)
     bound = (window + 0.5) * scene.units[vol][:, None]

@@ -59,6 +59,7 @@ from mob_builder.canonical.features import (
     check_layout_version,
     TARGET_LAYOUT,
     advance,
+    frame_heading,
     goal_targets,
     reframe_state,
 )
@@ -214,7 +215,8 @@ def rollout_losses(core: Controller, batch: dict, config: Config, sampling: floa
             fresh = unpack_occupancy(batch["occupancy"][:, k + 1])
             if use.any():
                 rows = use.nonzero(as_tuple=True)[0]
-                resampled = canonical_occupancy(volumes, volume_index[rows], step["root"][rows], step["frame"][rows, 2])
+                resampled = canonical_occupancy(volumes, volume_index[rows], step["root"][rows],
+                                                 frame_heading(step["frame"][rows]))
                 fresh[rows] = resampled
             x = torch.where(use[:, None], step["x"], x_all[:, k + 1])
             h = torch.where(use[:, None], step["h"], h_all[:, k + 1])

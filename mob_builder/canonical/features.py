@@ -229,7 +229,7 @@ def run_features(joints, poses, foot_rest, soft_contacts: bool = False) -> dict[
         "next_state": pose_state(j(1), j(0), p(1), hd(1), hd(0), o(0), hd(0), foot_rest, soft_contacts),
         "future_positions": to_canonical(j(2)[..., goal, :], o(1), hd(1)).flatten(-2),
     })
-    frame = torch.stack([o(0)[..., 0], o(0)[..., 1], hd(0), j(0)[..., 0, 2]], dim=-1)
+    frame = make_frame(o(0), hd(0), j(0)[..., 0, 2])
     return {"x": x, "h": h, "y": y, "goal_world": j(0)[..., goal, :], "frame": frame, "step": n}
 
 
@@ -241,10 +241,37 @@ def run_features_np(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarray
     return {k: (v.numpy().astype(np.float32) if k != "step" else v.numpy()) for k, v in out.items()}
 
 
+#: A canonical frame as windows store it, ``[..., FRAME_WIDTH]``: the world origin's x and y (m,
+#: the root's floor point), the heading (rad about +z) and the root's height (m).
+FRAME_COLUMNS = ("origin_x", "origin_y", "heading", "root_z")
+FRAME_WIDTH = len(FRAME_COLUMNS)
+_OX, _OY, _HEADING, _ROOT_Z = range(FRAME_WIDTH)
+
+
+def make_frame(origin: torch.Tensor, heading: torch.Tensor, root_z: torch.Tensor) -> torch.Tensor:
+    """``[..., FRAME_WIDTH]`` from a world origin ``[..., 2+]`` (m; z ignored), heading ``[...]`` (rad)
+    and root height ``[...]`` (m)."""
+    return torch.stack([origin[..., 0], origin[..., 1], heading, root_z], dim=-1)
+
+
+def frame_heading(frame: torch.Tensor) -> torch.Tensor:
+    """Heading ``[...]`` (rad) of frames ``[..., FRAME_WIDTH]``."""
+    return frame[..., _HEADING]
+
+
+def frame_origin(frame: torch.Tensor) -> torch.Tensor:
+    """World origin ``[..., 3]`` (m, on the floor: z = 0) of frames ``[..., FRAME_WIDTH]``."""
+    return torch.stack([frame[..., _OX], frame[..., _OY], torch.zeros_like(frame[..., _OX])], dim=-1)
+
+
+def frame_root(frame: torch.Tensor) -> torch.Tensor:
+    """World root position ``[..., 3]`` (m) of frames ``[..., FRAME_WIDTH]``: the origin at the root's height."""
+    return torch.stack([frame[..., _OX], frame[..., _OY], frame[..., _ROOT_Z]], dim=-1)
+
+
 def goal_targets(goal_world: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
-    """Goal joints ``[..., 5, 3]`` (world) in the canonical frame ``[..., 4]`` -> ``[..., 15]``."""
-    origin = torch.stack([frame[..., 0], frame[..., 1], torch.zeros_like(frame[..., 0])], dim=-1)
-    return to_canonical(goal_world, origin, frame[..., 2]).flatten(-2)
+    """Goal joints ``[..., 5, 3]`` (world) in the canonical frame ``[..., FRAME_WIDTH]`` -> ``[..., 15]``."""
+    return to_canonical(goal_world, frame_origin(frame), frame_heading(frame)).flatten(-2)
 
 
 def feature_table() -> str:
@@ -320,8 +347,7 @@ def mirror_target(y: torch.Tensor) -> torch.Tensor:
 # --- auto-regressive step: a predicted target becomes the next state (rollouts, inference) --
 
 def _frame_parts(frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    origin = torch.stack([frame[..., 0], frame[..., 1], torch.zeros_like(frame[..., 0])], dim=-1)
-    return origin, frame[..., 2]
+    return frame_origin(frame), frame_heading(frame)
 
 
 def _rotate_vectors(flat: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
@@ -354,7 +380,7 @@ def reframe_state(x: torch.Tensor, frame: torch.Tensor, new_frame: torch.Tensor)
     rotations, the heading rate and contacts do not depend on the frame.
     """
     origin, heading = _frame_parts(new_frame)
-    relative = torch.swapaxes(world_from_canonical(heading), -1, -2) @ world_from_canonical(frame[..., 2])
+    relative = torch.swapaxes(world_from_canonical(heading), -1, -2) @ world_from_canonical(frame_heading(frame))
     p = STATE_LAYOUT.split(x)
     local = to_canonical(state_world_joints(x, frame), origin, heading)
     return STATE_LAYOUT.join({
@@ -381,10 +407,10 @@ def advance(x: torch.Tensor, y: torch.Tensor, frame: torch.Tensor) -> dict[str, 
     nxt = TARGET_LAYOUT.split(y)["next_state"]
     joints_next = state_world_joints(nxt, frame)  # [..., 22, 3]
     origin_next, heading_next = frame_of(joints_next)
-    frame_next = torch.stack([origin_next[..., 0], origin_next[..., 1], heading_next, joints_next[..., 0, 2]], -1)
+    frame_next = make_frame(origin_next, heading_next, joints_next[..., 0, 2])
     x_next = reframe_state(nxt, frame, frame_next)
     # rotation taking vectors of frame n into frame n + 1
-    relative = torch.swapaxes(world_from_canonical(heading_next), -1, -2) @ world_from_canonical(frame[..., 2])
+    relative = torch.swapaxes(world_from_canonical(heading_next), -1, -2) @ world_from_canonical(frame_heading(frame))
     p_now = STATE_LAYOUT.split(x)
     goal = list(GOAL_JOINTS)
     joints_now = state_world_joints(x, frame)

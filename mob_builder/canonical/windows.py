@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from mob_builder.canonical.features import run_features_np
+from mob_builder.canonical.features import frame_heading, run_features_np
 from mob_builder.canonical.occupancy import canonical_occupancy, pack_occupancy
 from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.conventions import CONTROLLER_STRIDE
@@ -37,7 +37,7 @@ def sequence_windows(joints: np.ndarray, poses: np.ndarray, foot_rest: np.ndarra
         f = run_features_np(joints[index], poses[index], foot_rest, soft_contacts)
         steps = f["step"]
         root = torch.as_tensor(joints[index[steps], 0], dtype=torch.float32)
-        heading = torch.as_tensor(f["frame"][:, 2], dtype=torch.float32)
+        heading = frame_heading(torch.as_tensor(f["frame"], dtype=torch.float32))
         occ = canonical_occupancy(volume, torch.zeros(len(steps), dtype=torch.int64), root, heading)
         for key in ("x", "h", "y", "goal_world", "frame"):
             parts[key].append(f[key])

@@ -146,7 +146,7 @@ def window_columns() -> tuple[Column, ...]:
     """The per-window arrays of ``windows/``, leading dimension W; widths computed from the feature
     layouts and the canonical grid. A function, not a constant, so that importing the schema (every
     reader and writer does) does not import torch with :mod:`mob_builder.canonical`."""
-    from mob_builder.canonical.features import HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
+    from mob_builder.canonical.features import FRAME_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT, TARGET_LAYOUT
     from mob_builder.canonical.occupancy import CELLS, PACKED_BYTES
 
     feature = ("window", "feature")
@@ -156,7 +156,7 @@ def window_columns() -> tuple[Column, ...]:
         Column("y", "float32", (TARGET_LAYOUT.width,), feature, "", "prediction target"),
         Column("goal_world", "float32", (len(GOAL_JOINTS), 3), ("window", "goal_joint", "xyz"), "m",
                "world positions of root, wrists, feet"),
-        Column("frame", "float32", (4,), ("window", "frame_param"), "m, rad",
+        Column("frame", "float32", (FRAME_WIDTH,), ("window", "frame_param"), "m, rad",
                "canonical frame: origin x, origin y (m), heading (rad), root height (m)"),
         Column("occupancy", "uint8", (PACKED_BYTES,), ("window", "byte"), "bits",
                f"canonical occupancy, {CELLS}^3 bits packed (numpy.packbits)"),
