@@ -34,8 +34,8 @@ import torch.multiprocessing  # registers the shared-memory tensor reductions
 import zarr
 
 from hoi_controller import data
-from mob_builder.store.window_reader import ShardReader
 from mob_builder.demo import write_demo_corpus
+from mob_builder.store.window_reader import ShardReader
 from mob_builder.store.windows import windows_group
 from pipeline.ingest import ingest
 from pipeline.windows import build_windows

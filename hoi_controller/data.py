@@ -80,13 +80,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from hoi_controller.batch import ExampleSpec, RingReader, RingWriter, allocate_buffer, gather_examples
+from hoi_controller.schedule import Schedule, assign_shards
 from mob_builder.canonical.features import check_layout_version
-from mob_builder.store.windows import FEATURE_WIDTHS, windows_group
 from mob_builder.errors import StoreError
 from mob_builder.store.reader import MobStore
 from mob_builder.store.window_reader import ShardData, ShardIndex, ShardReader, ShardRef, read_window_stats
-from hoi_controller.batch import ExampleSpec, RingReader, RingWriter, allocate_buffer, gather_examples
-from hoi_controller.schedule import Schedule, assign_shards
+from mob_builder.store.windows import FEATURE_WIDTHS, windows_group
 
 log = logging.getLogger(__name__)
 

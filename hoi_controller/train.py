@@ -52,17 +52,17 @@ from hoi_controller.data import WindowDataset, WindowLoader, load_stats
 from hoi_controller.losses import controller_loss
 from hoi_controller.model import Controller
 from mob_builder import __version__
-from mob_builder.canonical.occupancy import canonical_occupancy, unpack_occupancy
-from mob_builder.errors import MobError, StoreError
 from mob_builder.canonical.features import (
     FEATURE_LAYOUT_VERSION,
-    check_layout_version,
     TARGET_LAYOUT,
     advance,
+    check_layout_version,
     frame_heading,
     goal_targets,
     reframe_state,
 )
+from mob_builder.canonical.occupancy import canonical_occupancy, unpack_occupancy
+from mob_builder.errors import MobError, StoreError
 
 CHECKPOINT_VERSION = 2  # 2: numpy's RNG state as a tensor and plain values (1 held a numpy array)
 READABLE_CHECKPOINTS = (1, CHECKPOINT_VERSION)

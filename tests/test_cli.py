@@ -7,10 +7,10 @@ import ast
 import dataclasses
 import json
 import shutil
-import tomllib
 from pathlib import Path
 
 import pytest
+import tomllib
 import typer
 from typer.testing import CliRunner
 

@@ -6,15 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from mob_builder.canonical.occupancy import (
-    CELL_SIZE,
-    CELLS,
-    canonical_occupancy,
-    cell_centres,
-    pack_occupancy,
-    unpack_occupancy,
-)
-from mob_builder.corpora import get_corpus
 from mob_builder.canonical.features import (
     HISTORY_LAYOUT,
     STATE_LAYOUT,
@@ -28,6 +19,17 @@ from mob_builder.canonical.features import (
     run_features,
     run_features_np,
 )
+from mob_builder.canonical.occupancy import (
+    CELL_SIZE,
+    CELLS,
+    canonical_occupancy,
+    cell_centres,
+    pack_occupancy,
+    unpack_occupancy,
+)
+from mob_builder.canonical.volumes import SceneVolumes
+from mob_builder.canonical.windows import sequence_windows
+from mob_builder.corpora import get_corpus
 from mob_builder.mirror import mirror_record
 from mob_builder.process import process_sequence
 from mob_builder.record import VoxelSpec
@@ -36,8 +38,6 @@ from mob_builder.rotations import (
     matrix_to_axis_angle,
     rotation_about_z,
 )
-from mob_builder.canonical.volumes import SceneVolumes
-from mob_builder.canonical.windows import sequence_windows
 from tests.factories import amass_npz
 
 

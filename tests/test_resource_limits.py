@@ -22,8 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tests.corpus_fixtures import fixtures as fixture_modules
-from tests.factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.corpora import get_corpus, readers
@@ -33,6 +31,8 @@ from mob_builder.motion import MotionSequence
 from mob_builder.store.reader import MobStore
 from pipeline.cli import app
 from pipeline.ingest import ingest
+from tests.corpus_fixtures import fixtures as fixture_modules
+from tests.factories import amass_npz
 
 CODE = Path(readers.__file__).resolve().parents[2]  # the checkout whose mob_builder is under test
 BOMB_BYTES = 300 << 20

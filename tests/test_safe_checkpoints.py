@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from tests.factories import random_smplh_model
 from typer.testing import CliRunner
 
 import hoi_controller.train as train_module
@@ -25,6 +24,7 @@ from hoi_controller.train import RunOptions, TrainingError, latest_checkpoint, l
 from mob_builder.body.smplx_body import SmplxBody, find_model_file
 from mob_builder.motion import MotionSequence, from_flat_poses
 from mob_builder.store.reader import MobStore
+from tests.factories import random_smplh_model
 
 
 @pytest.fixture(scope="module")

@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from tests.corpus_fixtures import fixtures as fixture_modules
-from tests.numpy1_pickles import numpy1_pickle, sample_objects
 
 from mob_builder.corpora import get_corpus, readers
 from mob_builder.corpora.readers import load_joblib, load_pickle
 from mob_builder.errors import SourceError
 from pipeline.ingest import ingest
+from tests.corpus_fixtures import fixtures as fixture_modules
+from tests.numpy1_pickles import numpy1_pickle, sample_objects
 
 MODULES = fixture_modules()
 CODE = Path(readers.__file__).resolve().parents[2]  # the checkout whose mob_builder is under test

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 import zarr
-from tests.factories import amass_npz
 from typer.testing import CliRunner
 
 from mob_builder.errors import StoreBusyError
@@ -21,6 +20,7 @@ from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
 from pipeline.cli import app
 from pipeline.ingest import ingest
+from tests.factories import amass_npz
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -6,7 +6,6 @@ import os
 import pickle
 
 import pytest
-from tests.factories import amass_npz
 from typer.testing import CliRunner
 from zarr.storage import LocalStore
 
@@ -15,6 +14,7 @@ from mob_builder.store.reader import MobStore
 from mob_builder.store.validate import validate_store
 from mob_builder.store.writer import create_or_open_store
 from pipeline.cli import app
+from tests.factories import amass_npz
 
 
 def full_disk(monkeypatch, fails):

@@ -27,19 +27,19 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mob_builder.conventions import (
-    BODY_JOINT_NAMES,
-    BODY_MIRROR_PERMUTATION,
-    CONTROLLER_FPS,
-    FOOT_JOINTS,
-    GOAL_JOINTS,
-)
 from mob_builder.canonical.geometry import (
     axis_angle_to_matrix,
     matrix_to_rot6d,
     rot6d_to_matrix,
     rotation_z,
     wrap_angle,
+)
+from mob_builder.conventions import (
+    BODY_JOINT_NAMES,
+    BODY_MIRROR_PERMUTATION,
+    CONTROLLER_FPS,
+    FOOT_JOINTS,
+    GOAL_JOINTS,
 )
 
 FEATURE_LAYOUT_VERSION = 1

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 
 import zarr
 
+from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.store.schema import ATTR_INDEX, ATTR_REPORT, SEQUENCE_GROUP, SHARDS_GROUP
-from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.validate import describe_error, read_arrays, read_shard, read_windows
 
 

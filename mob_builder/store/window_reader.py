@@ -25,10 +25,10 @@ import numpy as np
 import zarr
 
 from mob_builder.canonical.features import check_layout_version
-from mob_builder.store.windows import ATTR_WINDOWS, FEATURE_WIDTHS, ROOT_STATS_ATTR, WINDOWS_GROUP, stats_group
 from mob_builder.errors import StoreError
 from mob_builder.store.reader import MobStore
 from mob_builder.store.schema import OCCUPANCY_BITS, OCCUPANCY_GROUP, SEQUENCE_GROUP, SHARDS_GROUP, window_columns
+from mob_builder.store.windows import ATTR_WINDOWS, FEATURE_WIDTHS, ROOT_STATS_ATTR, WINDOWS_GROUP, stats_group
 
 SPLITS = {"train": 0, "test": 1}  # values of windows/split; "all" takes both
 #: the windows arrays the loader reads (the schema's :func:`window_columns` but ``phase`` and
