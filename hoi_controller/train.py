@@ -65,7 +65,7 @@ from mob_builder.canonical.occupancy import canonical_occupancy, unpack_occupanc
 from mob_builder.errors import MobError, StoreError
 
 CHECKPOINT_VERSION = 2  # 2: numpy's RNG state as a tensor and plain values (1 held a numpy array)
-READABLE_CHECKPOINTS = (1, CHECKPOINT_VERSION)
+READABLE_CHECKPOINTS = (CHECKPOINT_VERSION,)
 KEEP_CHECKPOINTS = 3
 CHECKPOINT_KEYS = ("checkpoint_version", "step", "model", "optimizer", "scheduler", "loader", "rng", "config",
                    "feature_layout_version", "stats")
@@ -227,22 +227,11 @@ def rollout_losses(core: Controller, batch: dict, config: Config, sampling: floa
 
 # --- checkpoints ------------------------------------------------------------------------------
 
-def _numpy_reconstruct():
-    try:
-        from numpy._core.multiarray import _reconstruct
-    except ImportError:  # numpy < 2
-        from numpy.core.multiarray import _reconstruct
-    return _reconstruct
-
-
-#: the only globals a checkpoint may reference besides torch's own (tensors, plain containers): what
-#: the uint32 array of a format-1 checkpoint's numpy RNG state needs (array reconstructor, under
-#: numpy 1's and 2's module names; ndarray; dtype; the uint32 dtype class, which its state builds)
-LEGACY_NUMPY_GLOBALS = [(_numpy_reconstruct(), "numpy._core.multiarray._reconstruct"),
-                        (_numpy_reconstruct(), "numpy.core.multiarray._reconstruct"), np.ndarray, np.dtype,
-                        type(np.dtype(np.uint32))]
-ALLOWED_GLOBAL_NAMES = {"numpy._core.multiarray._reconstruct", "numpy.core.multiarray._reconstruct",
-                        "numpy.ndarray", "numpy.dtype"}
+#: globals of a format-1 checkpoint's numpy RNG state (a uint32 array). They are NOT allowed: given
+#: to torch's ``weights_only`` loader, numpy's reconstructors take their shape and object lists from
+#: the file unchecked (a short object list reads out of bounds), so such a file is refused instead.
+LEGACY_NUMPY_GLOBALS = {"numpy._core.multiarray._reconstruct", "numpy.core.multiarray._reconstruct",
+                        "numpy.ndarray", "numpy.dtype", "numpy.dtypes.UInt32DType"}
 
 
 def rng_state(generator: torch.Generator) -> dict:
@@ -260,13 +249,11 @@ def rng_state(generator: torch.Generator) -> dict:
 
 
 def set_rng_state(state: dict, generator: torch.Generator) -> None:
-    """Restore :func:`rng_state`'s states (also a format-1 checkpoint's numpy state tuple)."""
+    """Restore :func:`rng_state`'s states."""
     torch.set_rng_state(state["torch"])
     saved = state["numpy"]
-    if isinstance(saved, dict):
-        saved = (saved["bit_generator"], saved["key"].numpy().astype(np.uint32), saved["pos"], saved["has_gauss"],
-                 saved["cached_gaussian"])
-    np.random.set_state(saved)
+    np.random.set_state((saved["bit_generator"], saved["key"].numpy().astype(np.uint32), saved["pos"],
+                         saved["has_gauss"], saved["cached_gaussian"]))
     version, internal, gauss_next = state["python"]
     random.setstate((version, tuple(internal), gauss_next))
     generator.set_state(state["generator"])
@@ -296,21 +283,25 @@ def _foreign_globals(path: Path) -> list[str]:
         found = torch.serialization.get_unsafe_globals_in_checkpoint(path)
     except Exception:
         return []
-    return sorted(set(found) - ALLOWED_GLOBAL_NAMES)
+    return sorted(set(found))
 
 
 def load_checkpoint(path: Path) -> dict:
-    """The checkpoint at ``path``, loaded with ``weights_only=True``: tensors, plain containers,
-    strings and numbers only, plus numpy's array reconstructors for format-1 files (never code).
+    """The checkpoint at ``path``, loaded with ``weights_only=True`` and no extra allowed globals:
+    tensors, plain containers, strings and numbers only (never code, never a numpy object).
 
     Anything else (a file that is not a checkpoint, truncated, referencing other globals, of
     another format or feature layout) raises one-line :class:`TrainingInputError` naming the file.
     """
     try:
-        with torch.serialization.safe_globals(LEGACY_NUMPY_GLOBALS):
-            payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
         foreign = _foreign_globals(path)
+        if foreign and set(foreign) <= LEGACY_NUMPY_GLOBALS:
+            raise TrainingInputError(f"{path}: not a readable checkpoint: it holds numpy arrays, which hoi-train "
+                                     "does not unpickle from files on disk (a format-1 checkpoint, written before "
+                                     f"format {CHECKPOINT_VERSION}, holds its numpy RNG state so and cannot be "
+                                     "resumed by this version)") from None
         if foreign:  # torch's own message suggests weights_only=False, which is exactly what we refuse
             raise TrainingInputError(f"{path}: refused: it references {', '.join(foreign)}, which no hoi-train "
                                      "checkpoint holds (loading it could run code); delete it to resume from the "

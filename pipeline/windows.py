@@ -65,12 +65,13 @@ def build_windows(store: str, *, workers: int = 2, scheduler: str | None = None,
     Holds the store's writer lock for the whole run (``lock_timeout``: see ``ingest``).
     """
     started = time.time()
-    with StoreLock(store, f"mob-builder windows {store}", lock_timeout):
-        return _build_windows(store, workers, scheduler, soft_contacts, force, progress, started)
+    with StoreLock(store, f"mob-builder windows {store}", lock_timeout) as lock:
+        # without an exclusive lock another writer may own an uncommitted group: leave leftovers alone
+        return _build_windows(store, workers, scheduler, soft_contacts, force, progress, started, lock.exclusive)
 
 
 def _build_windows(store: str, workers: int, scheduler: str | None, soft_contacts: bool, force: bool,
-                   progress: bool, started: float) -> WindowsSummary:
+                   progress: bool, started: float, exclusive: bool) -> WindowsSummary:
     from tqdm import tqdm
 
     reader = MobStore(store)
@@ -82,7 +83,7 @@ def _build_windows(store: str, workers: int, scheduler: str | None, soft_contact
     except StoreError as exc:
         raise StoreError(f"{store}: {exc}") from None
     root = open_for_windows(store)
-    summary.removed = remove_leftover_groups(root)
+    summary.removed = remove_leftover_groups(root) if exclusive else []
     todo, replacing = [], set()
     for entry in reader.index:
         done = layout_version_problem(entry.get("windows", {}).get("feature_layout_version"), "windows") is None
@@ -108,7 +109,8 @@ def _build_windows(store: str, workers: int, scheduler: str | None, soft_contact
             bar.update(1)
     bar.close()
     if summary.failed:
-        summary.removed += remove_leftover_groups(root)  # the rebuilt groups never switched to
+        if exclusive:  # the rebuilt groups never switched to (else a later exclusive run removes them)
+            summary.removed += remove_leftover_groups(root)
     elif summary.shards and (pending or summary.built or force or not stats_current(root)):
         commit_windows(root, pending, stats=True)
     summary.seconds = time.time() - started

@@ -131,23 +131,56 @@ def test_files_that_are_not_checkpoints_give_one_line_naming_the_file(trained, t
         assert "\n" not in str(err.value) and "weights_only" not in str(err.value)
 
 
-def test_format_1_checkpoint_with_numpy_rng_state_still_resumes_exactly(trained, store, tmp_path):
-    """Checkpoints written before this format held numpy's state tuple (a uint32 array): they load
-    through the exact numpy allow-list and resume like the current format."""
-    out, good = copy_run(trained, tmp_path)
-    current = run(store, out, 3, resume=True)["history"]
+def test_format_1_checkpoint_with_numpy_rng_state_is_refused_naming_the_format(trained, store, tmp_path):
+    """Checkpoints written before this format held numpy's state tuple (a uint32 array). Reading it
+    would mean handing numpy's reconstructors to the loader, whose shapes and object lists then come
+    from the file unchecked, so such a file is refused with one line, and nothing is loaded."""
     legacy_out, legacy = copy_run(trained, tmp_path / "legacy")
     payload = torch.load(legacy, map_location="cpu", weights_only=True)
     state = payload["rng"]["numpy"]
     payload["rng"]["numpy"] = (state["bit_generator"], state["key"].numpy().astype(np.uint32), state["pos"],
                                state["has_gauss"], state["cached_gaussian"])
-    payload["rng"]["python"] = tuple(payload["rng"]["python"])
     payload["checkpoint_version"] = 1
     torch.save(payload, legacy)
     assert "numpy.ndarray" in torch.serialization.get_unsafe_globals_in_checkpoint(legacy)
-    resumed = run(store, legacy_out, 3, resume=True)["history"]
-    assert [r["step"] for r in resumed] == [3]
-    assert resumed[0]["total"] == current[0]["total"]
+    with pytest.raises(TrainingError, match=f"{legacy.name}: not a readable checkpoint: it holds numpy arrays.*format-1 checkpoint.*cannot be "
+                       "resumed"):
+        load_checkpoint(legacy)
+
+
+def test_checkpoint_with_a_short_numpy_object_array_is_refused_without_crashing(tmp_path):
+    """An object array whose list is shorter than its shape reads out of bounds if numpy builds it:
+    the loader must refuse the file before that (run in a subprocess, so a crash fails the test)."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "checkpoints" / "step-00000001.pt"
+    script = f"""
+import pickle, sys, torch
+import numpy as np
+from pathlib import Path
+try:
+    from numpy._core.multiarray import _reconstruct
+except ImportError:
+    from numpy.core.multiarray import _reconstruct
+class ObjectDtype:
+    def __reduce__(self):  # np.dtype("O") built by a bare call, with no BUILD step after it
+        return (np.dtype, ("O", False, True))
+class Short:
+    def __reduce__(self):  # an object array of shape (100000,) whose state lists one object
+        return (_reconstruct, (np.ndarray, (0,), b"b"), (1, (100000,), ObjectDtype(), False, [1]))
+path = Path({str(path)!r}); path.parent.mkdir(parents=True)
+torch.save({{"checkpoint_version": 2, "a": Short()}}, path)
+from hoi_controller.train import TrainingError, load_checkpoint
+try:
+    out = load_checkpoint(path)
+    print("LOADED", out["a"].shape)
+except TrainingError as exc:
+    print("REFUSED", exc)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "REFUSED" in done.stdout and str(path) in done.stdout, done.stdout + done.stderr[-2000:]
 
 
 def test_non_finite_loss_on_finite_inputs_names_the_iteration_and_every_shard(trained, store, tmp_path, monkeypatch):
