@@ -198,6 +198,9 @@ def test_the_allow_list_is_exact_pairs_without_dotted_names():
         assert "." not in name, (module, name)
         assert module.split(".")[0] in ("numpy", "builtins", "__builtin__", "collections", "_codecs"), module
     assert ("numpy.testing._private.utils", "runstring") not in allowed
+    # what the unpickler resolves is exactly the documented list, for plain pickles and joblib files
+    for joblib in (False, True):
+        assert set(readers.SafeUnpickler(io.BytesIO(b""), joblib=joblib)._globals) == allowed
 
 
 # --- what a corpus pickle may hold still loads ----------------------------------------------------

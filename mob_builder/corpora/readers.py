@@ -78,11 +78,6 @@ _DTYPE_KINDS = frozenset("biufcSUVO")
 _MAX_NDIM = 32
 
 
-def allowed_class(module: str, name: str) -> bool:
-    """Whether a corpus pickle may name the global ``module.name`` (exact pairs only)."""
-    return (module, name) in ALLOWED_GLOBALS
-
-
 def _refuse(what: str) -> pickle.UnpicklingError:
     return pickle.UnpicklingError(f"refusing to unpickle {what} (only numpy arrays, dtypes, scalars and builtins)")
 
@@ -155,8 +150,7 @@ class SafeUnpickler(pickle._Unpickler):  # the pure-Python unpickler: its BUILD 
                                    ("bytes", _bytes), ("bytearray", _bytearray))},
             ("collections", "OrderedDict"): collections.OrderedDict,
             ("_codecs", "encode"): _encode,
-        }
-        assert set(self._globals) == ALLOWED_GLOBALS
+        }  # keys: exactly ALLOWED_GLOBALS (tests/test_safe_readers.py checks that they agree)
 
     def find_class(self, module: str, name: str):
         key = (module, name)
