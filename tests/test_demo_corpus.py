@@ -183,48 +183,56 @@ def test_deterministic_and_seeded(corpus, tmp_path):
 
 def array_digest(path: Path) -> str:
     """sha256 (first 16 hex digits) over every array of an npz file, in stored order: key,
-    dtype, shape and raw bytes. Independent of the zip container, so only data changes count."""
+    dtype, shape and values. Independent of the zip container, so only data changes count.
+
+    Floating-point values are hashed rounded to 1e-6 (m, rad): numpy's vectorised sin/cos
+    differ in the last bit between CPUs (AVX-512 Xeon vs AVX2 EPYC), and a data change
+    worth pinning is far larger than that.
+    """
     digest = hashlib.sha256()
     with np.load(path, allow_pickle=False) as data:
         for key in data.files:
             array = np.ascontiguousarray(data[key])
             digest.update(f"{key}|{array.dtype.str}|{array.shape}\0".encode())
+            if array.dtype.kind == "f":
+                array = np.round(array.astype(np.float64), 6) + 0.0  # + 0.0: -0.0 and 0.0 hash alike
             digest.update(array.tobytes())
     return digest.hexdigest()[:16]
 
 
 #: The v1 demo corpus: ``mob-builder demo-corpus DIR --n 24 --seed 0`` as written by the
-#: single-module ``mob_builder/demo.py`` (commit 4a93978), hashed by :func:`array_digest`.
+#: single-module ``mob_builder/demo.py`` (commit 4a93978), hashed by :func:`array_digest`
+#: (regenerated from 4a93978's own code when the digest began rounding floats).
 #: Any change to the generated data must change this table deliberately (a new corpus version).
 V1_DEMO_CORPUS = {
-    "DemoSubject01/crouch_02_poses.npz": "def31cc43469f8f9",
-    "DemoSubject01/reach_03_poses.npz": "f939f1ea65846380",
-    "DemoSubject01/shape.npz": "9764eaeeaa2f14d9",
-    "DemoSubject01/sit_stand_01_poses.npz": "37f718fa2055090b",
-    "DemoSubject01/walk_arc_02_poses.npz": "7b9cadb17ab8d497",
-    "DemoSubject01/walk_scurve_03_poses.npz": "9809bbd935a4abfe",
-    "DemoSubject01/walk_straight_01_poses.npz": "4f052e8b7f66ab27",
-    "DemoSubject02/crouch_01_poses.npz": "9129619c080b16e4",
-    "DemoSubject02/reach_02_poses.npz": "7ef19562014d4607",
-    "DemoSubject02/shape.npz": "11bed08b31cab046",
-    "DemoSubject02/turn_in_place_03_poses.npz": "5a8b63eda48be5f7",
-    "DemoSubject02/walk_arc_01_poses.npz": "3ee8d983a4c06322",
-    "DemoSubject02/walk_scurve_02_poses.npz": "9be1cccd8f9681ad",
-    "DemoSubject02/walk_straight_04_poses.npz": "08e20b5446b39e81",
-    "DemoSubject03/reach_01_poses.npz": "2bec761c96dc84a1",
-    "DemoSubject03/shape.npz": "feb7a8148d61b2d5",
-    "DemoSubject03/sit_stand_03_poses.npz": "fafa665f2deafb10",
-    "DemoSubject03/turn_in_place_02_poses.npz": "654d8a0e2b94cd2e",
-    "DemoSubject03/walk_arc_04_poses.npz": "27114f73b892eb9d",
-    "DemoSubject03/walk_scurve_01_poses.npz": "a08ae40586b37896",
-    "DemoSubject03/walk_straight_03_poses.npz": "b30c9699c7e6c771",
-    "DemoSubject04/crouch_03_poses.npz": "1fa42d226080cdac",
-    "DemoSubject04/shape.npz": "af3404b8994a69c8",
-    "DemoSubject04/sit_stand_02_poses.npz": "b4bcdca5a7b91352",
-    "DemoSubject04/turn_in_place_01_poses.npz": "009a0875fc645613",
-    "DemoSubject04/walk_arc_03_poses.npz": "28e26c6e7d5d2ec1",
-    "DemoSubject04/walk_scurve_04_poses.npz": "a48cc5199b54ff9d",
-    "DemoSubject04/walk_straight_02_poses.npz": "430c831aba592d36",
+    "DemoSubject01/crouch_02_poses.npz": "d9d2f81fa227580a",
+    "DemoSubject01/reach_03_poses.npz": "e8b4c89cff171d87",
+    "DemoSubject01/shape.npz": "2cc2273430cc3a44",
+    "DemoSubject01/sit_stand_01_poses.npz": "e4f72838071b4ab7",
+    "DemoSubject01/walk_arc_02_poses.npz": "2d7ad2ede627fec9",
+    "DemoSubject01/walk_scurve_03_poses.npz": "1c2992971ba8cd89",
+    "DemoSubject01/walk_straight_01_poses.npz": "9a941f935977b67a",
+    "DemoSubject02/crouch_01_poses.npz": "5127f9090e064525",
+    "DemoSubject02/reach_02_poses.npz": "1686417a131f07bc",
+    "DemoSubject02/shape.npz": "21d1513bbd2ffff6",
+    "DemoSubject02/turn_in_place_03_poses.npz": "d28b46e1e4f232ca",
+    "DemoSubject02/walk_arc_01_poses.npz": "260e607fa2b42eb3",
+    "DemoSubject02/walk_scurve_02_poses.npz": "6caaedcc2e98c2e5",
+    "DemoSubject02/walk_straight_04_poses.npz": "c44bd16280b35d18",
+    "DemoSubject03/reach_01_poses.npz": "de713eb2525fbb29",
+    "DemoSubject03/shape.npz": "6a5091774628f0db",
+    "DemoSubject03/sit_stand_03_poses.npz": "f82adbc0a8340cb4",
+    "DemoSubject03/turn_in_place_02_poses.npz": "33f9c23284adcb8b",
+    "DemoSubject03/walk_arc_04_poses.npz": "66bde60a2873bc27",
+    "DemoSubject03/walk_scurve_01_poses.npz": "216ddcfb63a3a91d",
+    "DemoSubject03/walk_straight_03_poses.npz": "4d6d3b185956497c",
+    "DemoSubject04/crouch_03_poses.npz": "9ff0a156c7543de4",
+    "DemoSubject04/shape.npz": "55d8302bb995af53",
+    "DemoSubject04/sit_stand_02_poses.npz": "85d8c2579982f757",
+    "DemoSubject04/turn_in_place_01_poses.npz": "f05920cc2ffa65f9",
+    "DemoSubject04/walk_arc_03_poses.npz": "0f934226881b897d",
+    "DemoSubject04/walk_scurve_04_poses.npz": "48bace5dd09fea83",
+    "DemoSubject04/walk_straight_02_poses.npz": "d81acbdc7f99fd7a",
 }
 
 
