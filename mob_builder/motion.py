@@ -131,24 +131,29 @@ class MotionSequence:
     def slice(self, start: int, stop: int) -> MotionSequence:
         return self.replace(poses=self.poses[start:stop], trans=self.trans[start:stop])
 
-    def rotate_world(self, rotation: np.ndarray, translation: np.ndarray | None = None) -> MotionSequence:
-        """Apply a rigid world transform ``p -> R p + t`` to the motion.
+    def rotate_world(self, rotation: np.ndarray, translation: np.ndarray | None = None, *,
+                     pelvis: np.ndarray | None = None) -> MotionSequence:
+        """Re-express the motion in another frame: world points map as ``p -> R p + t``.
 
-        ``rotation``: ``[3, 3]``. The root orientation becomes ``R @ R_root`` and the
-        translation ``R @ trans + t``. SMPL turns the body about its pelvis J0, not the origin,
-        so the posed body comes out displaced by the constant ``(R - I) J0`` relative to the
-        exact transform: a rigid shift of the whole sequence, which the per-sequence floor
-        and volume origin absorb.
+        ``rotation``: ``[3, 3]``, or ``[T, 3, 3]`` for a frame that moves (FLAG3D's per-frame
+        ``Rh``); ``translation``: ``[3]`` or ``[T, 3]`` metres. The root orientation becomes
+        ``R @ R_root``. SMPL turns the body about its pelvis ``trans + J0``, not about the origin,
+        so the exact change is ``trans -> R (trans + J0) - J0 + t`` with ``pelvis`` = J0 ``[3]``
+        of the body that will pose the motion (see :meth:`CorpusAdapter.rest_pelvis
+        <mob_builder.corpora.base.CorpusAdapter.rest_pelvis>`): every vertex of the posed body
+        then lands at ``R v + t``. Without ``pelvis`` the root is turned about the origin
+        (``R trans + t``), which displaces the posed body by ``(R - I) J0``.
         """
         rotation = np.asarray(rotation, dtype=np.float64)
         poses = self.poses.copy()
         root = axis_angle_to_matrix(poses[:, 0].astype(np.float64))
         poses[:, 0] = matrix_to_axis_angle(rotation @ root).astype(np.float32)
-        trans = self.trans.astype(np.float64) @ rotation.T
+        j0 = np.zeros(3) if pelvis is None else np.asarray(pelvis, dtype=np.float64).reshape(3)
+        pivot = self.trans.astype(np.float64) + j0
+        trans = np.einsum("...ij,...j->...i", rotation, pivot) - j0
         if translation is not None:
             trans = trans + np.asarray(translation, dtype=np.float64)
         return self.replace(poses=poses, trans=trans.astype(np.float32))
-
 
 def from_flat_poses(
     poses: np.ndarray,

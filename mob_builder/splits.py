@@ -14,9 +14,12 @@ DEFAULT_TEST_FRACTION = 0.014
 MIRROR_SUFFIX = "~mirror"
 
 
-def sequence_id(corpus: str, source: str, person: int = 0, mirrored: bool = False) -> str:
-    """``'<corpus>/<source>#<person>'``, plus ``'~mirror'`` for a mirrored copy."""
-    return f"{corpus}/{source}#{person}" + (MIRROR_SUFFIX if mirrored else "")
+def sequence_id(corpus: str, source: str, person: int = 0, mirrored: bool = False, run: int | None = None) -> str:
+    """``'<corpus>/<source>#<person>'``, plus ``'@<run>'`` for one of several gap-free runs of a
+    per-frame capture (``run``: the run's first frame slot, so ids do not depend on the other
+    runs), plus ``'~mirror'`` for a mirrored copy."""
+    part = "" if run is None else f"@{int(run)}"
+    return f"{corpus}/{source}#{person}{part}" + (MIRROR_SUFFIX if mirrored else "")
 
 
 def split_of(corpus: str, capture: str, test_fraction: float = DEFAULT_TEST_FRACTION) -> str:

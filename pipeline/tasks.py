@@ -74,14 +74,14 @@ def _report(ref: SourceRef, reason: str) -> dict:
 def source_records(ref: SourceRef, corpus_root: Path, task: ShardTask,
                    progress: Progress | None = None) -> list[SequenceRecord]:
     """All records (and mirrored copies when ``task.mirror``) of one source file."""
-    adapter = get_corpus(task.corpus, dict(task.corpus_options))
     body = body_for(task.body)
+    adapter = get_corpus(task.corpus, dict(task.corpus_options)).use_body(body)  # frame changes pivot on its J0
     records = []
     for seq in adapter.read(Path(ref.path), corpus_root):
         record = process_sequence(seq, body, task.spec, max_seconds=task.max_seconds, progress=progress)
         capture = str(seq.meta.get("capture", seq.source))
         record.info.update(
-            sequence_id=sequence_id(seq.corpus, seq.source, seq.person),
+            sequence_id=sequence_id(seq.corpus, seq.source, seq.person, run=seq.meta.get("run")),
             source_sha256=ref.sha256,
             capture=capture,
             split=split_of(seq.corpus, capture, task.test_fraction),

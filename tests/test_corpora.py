@@ -1,8 +1,9 @@
 """Corpus adapters against faithful fixtures of each official release (see tests/corpus_fixtures).
 
 The contract every adapter meets: ``discover`` finds exactly the released motion files; ``read``
-recovers the known z-up motion the fixture encoded (rotations to 1e-4, translation up to a
-constant pivot shift, frame rate, gender, persons); bad files fail with the file named and
+recovers the known z-up motion the fixture encoded (rotations and translation to 1e-4 in the
+source's own world, frame changes exact about the posing body's pelvis; frame rate, gender,
+persons); bad files fail with the file named and
 the build goes on.
 """
 
@@ -84,9 +85,9 @@ def test_adapter_recovers_the_fixture_motion(corpus, tmp_path):
             else:
                 hands = seq.poses[:, 22:]
                 assert np.allclose(hands, 0) or np.allclose(hands, relaxed_hand_pose(), atol=1e-5), where
-            offset = seq.trans.astype(np.float64) - ref.transl
-            assert offset.std(axis=0).max() < 1e-4, f"{where}: translation differs by more than a constant shift"
-            assert np.linalg.norm(offset.mean(axis=0)) < 1.0, f"{where}: translation shifted by {offset.mean(0)}"
+            # exact, in the source's own world (scan, scene, mocap world turned z-up): no constant shift
+            np.testing.assert_allclose(seq.trans.astype(np.float64), ref.transl, atol=1e-4,
+                                       err_msg=f"{where}: translation")
             if fixture.gender_stored:
                 assert seq.gender == ref.gender, where
 

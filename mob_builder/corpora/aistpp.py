@@ -106,4 +106,4 @@ class AistppAdapter(CorpusAdapter):
             meta={"smpl_scaling": scale, "gender": "male: the SMPL model of the official fits (none stored)",
                   "betas": "zeros: the official fits keep betas at zero"},
         )
-        return [y_up_to_z_up(seq)]
+        return [y_up_to_z_up(seq, self.rest_pelvis(seq))]

@@ -10,8 +10,15 @@ Format followed: the released per-sequence ``*_poses.npz`` (SMPL+H G) and ``*_st
 * ``gender`` a 0-d array of str **or bytes** (``b'female'``);
 * ``mocap_framerate`` (SMPL-H release) or ``mocap_frame_rate`` (SMPL-X release), float.
 
-Each subject folder also holds a ``shape.npz`` with only ``betas`` and ``gender``: reported
-as skipped, not failed.
+Only the members above are read (:func:`~.readers.read_npz` never decompresses the others), so
+the SMPL-X N files as MoSh++ writes them (``MoSh.load_as_amass_npz``: ``np.savez`` of its dict,
+with ``markers_latent_vids`` a pickled dict, ``latent_labels``, ``markers_latent``,
+``mocap_time_length``, ``num_betas``, ``root_orient``/``pose_body``/``pose_hand``/``pose_jaw``/
+``pose_eye``) read like the SMPL+H G ones.
+
+Files without motion (neither ``poses`` nor ``trans``) are reported as skipped, not failed: the
+SMPL+H release's ``shape.npz`` (``betas``, ``gender``) and MoSh++'s ``<gender>_stagei.npz``
+beside the SMPL-X takes (gender, surface model, marker layout, ``betas`` or ``v_template``).
 """
 
 from __future__ import annotations
@@ -28,6 +35,13 @@ from mob_builder.motion import MotionSequence, from_flat_poses
 RATE_KEYS = ("mocap_framerate", "mocap_frame_rate")
 #: The members read; the rest (SMPL-X releases add markers, latent vids as object arrays...) are not.
 KEYS = ("poses", "trans", "betas", "gender", "surface_model_type", *RATE_KEYS)
+
+
+def no_motion_reason(path: Path) -> str:
+    """Why an npz holding neither ``poses`` nor ``trans`` is skipped, not failed."""
+    if Path(path).name.endswith("_stagei.npz"):
+        return "MoSh++ stage-I file (body shape and marker layout of the subject, no motion)"
+    return "body-shape file (no poses or trans: no motion)"
 
 
 def amass_frame_rate(arrays: dict[str, np.ndarray], path: Path) -> float:
@@ -51,10 +65,8 @@ class AmassAdapter(CorpusAdapter):
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         arrays = read_npz(path, optional=KEYS)
-        if "poses" not in arrays:
-            if "betas" in arrays and "trans" not in arrays:
-                raise SkippedSource(path, "body-shape file (betas and gender only, no poses)")
-            raise SourceError(path, f"missing key 'poses' (keys present: {list(arrays.members)})")
+        if "poses" not in arrays and "trans" not in arrays:
+            raise SkippedSource(path, no_motion_reason(path))
         if "trans" not in arrays:
             raise SourceError(path, f"missing key 'trans' (keys present: {list(arrays.members)})")
         poses = np.asarray(arrays["poses"])

@@ -41,8 +41,6 @@ from mob_builder.motion import MotionSequence, from_flat_poses
 FPS = 30.0  # inferred (official viewer playback rate); not stored
 NUM_BETAS = 10
 SUFFIX = ".smplx.npy"
-#: the mean body-up direction must be within about 60 degrees of world +z
-MIN_UPRIGHT = 0.5
 
 
 @lru_cache(maxsize=4)

@@ -62,6 +62,27 @@ class CorpusAdapter:
         if options:
             raise MobError(f"corpus {self.name!r} takes no options (got {', '.join(sorted(options))})")
 
+    #: The body model that will pose what this adapter reads (None: the default body, the
+    #: mannequin); set with :meth:`use_body`. Its rest pelvis is the pivot of every frame change.
+    body: object | None = None
+
+    def use_body(self, body: object) -> CorpusAdapter:
+        """Pose-exact frame changes for ``body`` (a :class:`~mob_builder.body.BodyModel`); returns self."""
+        self.body = body
+        return self
+
+    def rest_pelvis(self, seq: MotionSequence) -> np.ndarray:
+        """J0 ``[3]`` (metres, body frame) of the body that poses ``seq``, betas included: the point
+        SMPL's root turns about. A change of frame of a translation is exact only about it
+        (``R (trans + J0) - J0 + t``, :meth:`MotionSequence.rotate_world`)."""
+        body = self.body if self.body is not None else default_body()
+        return np.asarray(body.rest_pelvis(seq), dtype=np.float64).reshape(3)
+
+    def change_frame(self, seq: MotionSequence, rotation: np.ndarray, translation: np.ndarray | None = None,
+                     ) -> MotionSequence:
+        """``seq`` re-expressed by the world change ``p -> R p + t``, exact about the posing body's pelvis."""
+        return seq.rotate_world(rotation, translation, pelvis=self.rest_pelvis(seq))
+
     def options(self) -> dict:
         """The options this adapter was made with (passed on to workers)."""
         return {}
@@ -157,6 +178,18 @@ class CorpusAdapter:
             return Path(path).resolve().relative_to(Path(root).resolve()).as_posix()
         except ValueError:
             return Path(path).name
+
+
+_DEFAULT_BODY: list[object] = []
+
+
+def default_body() -> object:
+    """The body ``mob-builder`` poses with unless told otherwise (the mannequin), loaded once."""
+    if not _DEFAULT_BODY:
+        from mob_builder.body import load_body_model
+
+        _DEFAULT_BODY.append(load_body_model("mannequin"))
+    return _DEFAULT_BODY[0]
 
 
 _REGISTRY: dict[str, type[CorpusAdapter]] = {}

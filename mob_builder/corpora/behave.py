@@ -21,13 +21,15 @@ Frame: the world is the colour camera of Kinect k1, OpenCV (x right, y down, z f
 then y-up -> z-up. The floor is slightly tilted in that frame (issue #37); not corrected here.
 **Unconfirmed:** that the 30 fps npz uses the same camera frame as the pickles (the maintainer
 says it comes from "additional data processing"); third-party loaders flip it the same way. As a
-guard a sequence whose body is upside down after the flip (median up axis along world z below 0)
-fails with a message naming this convention. The pelvis-pivot shift ``(R - I) J0`` of the flip is
-a constant absorbed by the per-sequence floor.
+guard a sequence whose body is not upright after the flip (leaning more than
+:data:`~.common.MAX_TILT_DEGREES` on the median, the threshold every adapter shares) fails with a
+message naming this convention. The flip turns the body about the posing body's rest pelvis
+(exact, ``R (trans + J0) - J0``): a stored motion lies in the k1 camera's frame, turned z-up.
 
 Time gaps (frames dropped for bad registration leave jumps in ``frame_times`` / folder times)
-are handled as in :func:`.common.assemble_frames`: short gaps interpolated, at a long gap the
-longest run is kept, too many missing frames -> SourceError. Hand poses are stored but are near
+are handled as in :func:`.common.assemble_frames`: short gaps interpolated, a long gap splits the
+sequence into runs (each run of at least :data:`~.common.MIN_RUN_SECONDS` a sequence of its own),
+too many missing frames -> SourceError. Hand poses are stored but are near
 the mean hand (the glove failed, issues #33/#35). ``k*.mocap.json`` (FrankMocap) is not read.
 """
 
@@ -42,8 +44,8 @@ from mob_builder.corpora.base import CorpusAdapter, register_corpus
 from mob_builder.corpora.common import (
     OPENCV_TO_Y_UP,
     assemble_frames,
+    check_upright,
     frames_array,
-    median_up_z,
     param_vector,
     require,
     y_up_to_z_up,
@@ -107,23 +109,24 @@ class BehaveAdapter(CorpusAdapter):
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
         path, root = Path(path), Path(root)
         if path.is_dir():
-            poses, trans, betas, fps, meta = self._read_frames(path)
+            runs = self._read_frames(path)
             seq_dir = path
         else:
-            poses, trans, betas, fps, meta = self._read_npz(path)
+            runs = self._read_npz(path)
             seq_dir = path.parent
         gender, info_path = self._gender(seq_dir, root, path)
-        seq = self.sequence(
-            path, root, poses=poses, trans=trans, betas=betas, gender=gender, fps=fps,
-            meta={"sequence": seq_dir.name, "info_json": self.relative(info_path, root), **meta},
-        )
-        seq = y_up_to_z_up(seq.rotate_world(OPENCV_TO_Y_UP))  # k1 camera (OpenCV) -> y-up -> z-up
-        upright = median_up_z(seq)
-        if upright < 0:
-            raise SourceError(path, f"body is upside down after the OpenCV -> y-up flip (median up component "
-                                    f"{upright:.2f}): this file is not in the y-down camera frame assumed")
-        seq.meta["median_up_z"] = upright
-        return [seq]
+        out = []
+        for poses, trans, betas, fps, meta in runs:  # one sequence per gap-free run
+            seq = self.sequence(
+                path, root, poses=poses, trans=trans, betas=betas, gender=gender, fps=fps,
+                meta={"sequence": seq_dir.name, "info_json": self.relative(info_path, root), **meta},
+            )
+            pelvis = self.rest_pelvis(seq)  # k1 camera (OpenCV) -> y-up -> z-up, about the posing body's pelvis
+            seq = y_up_to_z_up(seq.rotate_world(OPENCV_TO_Y_UP, pelvis=pelvis), pelvis)
+            seq.meta["median_up_z"] = check_upright(seq, path, self.name, "inferred: the k1 colour camera, OpenCV "
+                                                                          "y down, flipped to y-up")
+            out.append(seq)
+        return out
 
     def _read_npz(self, path: Path):
         arrays = read_npz(path, required=("poses", "trans", "betas"), optional=("frame_times",),
@@ -155,11 +158,14 @@ class BehaveAdapter(CorpusAdapter):
             times, slots = None, np.arange(count)
         flat = from_flat_poses(poses, self.family, str(path))
         frames = {int(s): (flat[i], trans[i]) for i, s in enumerate(slots)}
-        out_poses, out_trans, kept, report = assemble_frames(path, int(slots[-1]) + 1, frames, FPS)
-        meta = {"release": "30fps", "source_fps": FPS, **report}
-        if times is not None:
-            meta["first_time"] = float(times[0] + kept[0] / FPS)
-        return out_poses, out_trans, shape, FPS, meta
+        runs = assemble_frames(path, int(slots[-1]) + 1, frames, FPS)
+        out = []
+        for run in runs:
+            meta = {"release": "30fps", "source_fps": FPS, **run.run_meta(len(runs))}
+            if times is not None:
+                meta["first_time"] = float(times[0] + run.first / FPS)
+            out.append((run.poses, run.trans, shape, FPS, meta))
+        return out
 
     def _read_frames(self, folder: Path):
         entries = []
@@ -186,11 +192,10 @@ class BehaveAdapter(CorpusAdapter):
             trans = param_vector(params, "trans", 3, pkl)
             frames[slot] = (from_flat_poses(pose[None], self.family, str(pkl))[0], trans)
             shapes[slot] = frames_array(require(params, "betas", pkl), pkl, "betas").reshape(-1)
-        poses, trans, kept, report = assemble_frames(folder, int(slots[-1]) + 1, frames, fps)
-        betas = np.stack([shapes[k] for k in kept]).mean(axis=0)
-        meta = {"release": "per-frame fit02", "source_fps": fps, "first_time": float(times[0] + kept[0] * step),
-                **report}
-        return poses, trans, betas, fps, meta
+        runs = assemble_frames(folder, int(slots[-1]) + 1, frames, fps)
+        return [(run.poses, run.trans, np.stack([shapes[k] for k in run.kept]).mean(axis=0), fps,
+                 {"release": "per-frame fit02", "source_fps": fps, "first_time": float(times[0] + run.first * step),
+                  **run.run_meta(len(runs))}) for run in runs]
 
     @staticmethod
     def _gender(seq_dir: Path, root: Path, source: Path) -> tuple[object, Path]:

@@ -15,8 +15,9 @@ Format followed: ``chi3d/<split>/<subject>/smplx/<action>.json`` (action names h
 * ``betas`` [P,T,10], ``expression`` [P,T,10].
 
 Downloads from before mid-2023 hold only one person (issue
-sminchisescu-research/imar_vision_datasets_tools#5): a person axis of length 1 or 2 is
-accepted. One MotionSequence per person (person 0, 1), gender neutral (none stored), betas
+sminchisescu-research/imar_vision_datasets_tools#5). The first release has no person axis at
+all (``transl`` [T,3], ``global_orient`` [T,1,3,3], ...: read as one person, ``meta["layout"]``
+says so); later files have a person axis of length 1 or 2. One MotionSequence per person (person 0, 1), gender neutral (none stored), betas
 from the first frame.
 
 Unconfirmed, and how it is handled:
@@ -54,6 +55,12 @@ ROLES = ("w_markers", "wo_markers")
 ROTATIONS = (("global_orient", 1), ("body_pose", 21), ("left_hand_pose", 15), ("right_hand_pose", 15))
 
 
+def _is_frames(value: object) -> bool:
+    """Whether ``value`` is a non-empty list of 3-vectors (one person's ``transl`` [T, 3])."""
+    return isinstance(value, list) and bool(value) and all(
+        isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) for x in v) for v in value)
+
+
 def _person(value: object, person: int, path: Path, key: str) -> object:
     try:
         return value[person]
@@ -76,13 +83,18 @@ class Chi3dAdapter(CorpusAdapter):
         if not isinstance(data, dict):
             raise SourceError(path, f"expected a JSON object of SMPL-X parameters, got {type(data).__name__}")
         transl_all = require(data, "transl", path)
-        persons = len(transl_all) if isinstance(transl_all, list) else 0
-        framed = all(isinstance(p, list) and p and np.ndim(p[0]) == 1 for p in transl_all) if persons else False
-        if persons not in (1, 2) or not framed:
-            raise SourceError(path, f"transl must be [persons (1 or 2), T, 3] with a leading person axis; got "
-                                    f"{persons} top-level entries{'' if framed else ' that are not [T, 3] frames'}")
         for key, _ in ROTATIONS:
             require(data, key, path)
+        layout = "[P, T, ...]"
+        if _is_frames(transl_all):  # the first release: one person, no person axis
+            layout = "[T, ...] (first release, one person)"
+            data = {key: [value] for key, value in data.items()}
+            transl_all = data["transl"]
+        persons = len(transl_all) if isinstance(transl_all, list) else 0
+        framed = all(_is_frames(p) for p in transl_all) if persons else False
+        if persons not in (1, 2) or not framed:
+            raise SourceError(path, f"transl must be [T, 3] (first release) or [persons (1 or 2), T, 3]; got "
+                                    f"{persons} top-level entries{'' if framed else ' that are not [T, 3] frames'}")
         betas_all = data.get("betas")
         out = []
         for person in range(persons):
@@ -110,9 +122,9 @@ class Chi3dAdapter(CorpusAdapter):
                 gender="neutral",
                 person=person,
                 meta={"role": ROLES[person], "subject": path.parent.parent.name, "action": path.stem,
-                      "persons_in_file": persons, "fps": "50 (unconfirmed)",
+                      "persons_in_file": persons, "layout": layout, "fps": "50 (unconfirmed)",
                       "up_axis": "z (inferred; checked upright)"},
             )
-            check_upright(seq, path, self.name, "inferred z")
+            seq.meta["median_up_z"] = check_upright(seq, path, self.name, "inferred z")
             out.append(seq)
         return out

@@ -14,6 +14,11 @@ folder, beside a ``.bvh`` and ``vr_data.json`` that we do not need) with AMASS-s
 * ``gender`` a string scalar (the renderer's model folder name); ``mocap_frame_rate`` the rate,
   read from each file.
 
+The files come from MoSh++'s writer (``MoSh.load_as_amass_npz``), so they also hold members we
+never read (``markers_latent_vids``, a pickled dict, and the rest): only the keys above are
+decompressed. A MoSh++ stage-I file beside a take (``<gender>_stagei.npz``, no motion) is
+reported as skipped, not failed.
+
 Hands are relative to the flat hand (``human_body_prior``'s ``BodyModel`` adds no hand mean;
 inferred). **Frame:** the README says "All sequences are stored assuming a Y up, -Z forward
 frame of reference" (the VR scene frame, metres); we turn y-up into z-up
@@ -26,12 +31,15 @@ from pathlib import Path
 
 import numpy as np
 
+from mob_builder.corpora.amass import no_motion_reason
 from mob_builder.corpora.base import CorpusAdapter, register_corpus
 from mob_builder.corpora.common import frames_array, require, y_up_to_z_up
 from mob_builder.corpora.readers import read_npz
-from mob_builder.errors import SourceError
+from mob_builder.errors import SkippedSource, SourceError
 from mob_builder.motion import MotionSequence, from_flat_poses
 
+#: The members read (MoSh++'s markers, latent labels, per-part poses... are not).
+KEYS = ("poses", "trans", "betas", "mocap_frame_rate", "gender")
 #: Pose widths with the layout ``root 3 | body 63 | (jaw, eyes 9) | hands 90``.
 POSE_WIDTHS = (156, 165)
 
@@ -54,7 +62,9 @@ class CircleAdapter(CorpusAdapter):
     mirror = True
 
     def read(self, path: Path, root: Path) -> list[MotionSequence]:
-        arrays = read_npz(path, required=("poses", "trans", "betas", "mocap_frame_rate", "gender"))
+        arrays = read_npz(path, optional=KEYS)  # the other members MoSh++ writes are never decompressed
+        if "poses" not in arrays and "trans" not in arrays:
+            raise SkippedSource(path, no_motion_reason(path))
         poses = frames_array(require(arrays, "poses", path), path, "poses")
         if poses.ndim != 2 or poses.shape[1] not in POSE_WIDTHS:
             raise SourceError(path, f"poses must be [N, 165] (SMPL-X) or [N, 156], got shape {list(poses.shape)}")
@@ -73,4 +83,4 @@ class CircleAdapter(CorpusAdapter):
             fps=fps,
             meta={"source_fps": fps, "pose_width": int(poses.shape[1])},
         )
-        return [y_up_to_z_up(y_up)]
+        return [y_up_to_z_up(y_up, self.rest_pelvis(y_up))]

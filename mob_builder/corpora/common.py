@@ -7,6 +7,7 @@ metres; see :mod:`mob_builder.conventions`.
 from __future__ import annotations
 
 import itertools
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -29,16 +30,19 @@ from mob_builder.rotations import (
 OPENCV_TO_Y_UP = np.diag([1.0, -1.0, -1.0])
 
 
-def y_up_to_z_up(seq: MotionSequence) -> MotionSequence:
-    """Re-express a y-up motion in the z-up world (+90 degrees about x: y -> z, z -> -y)."""
-    return seq.rotate_world(Y_UP_TO_Z_UP)
+def y_up_to_z_up(seq: MotionSequence, pelvis: np.ndarray) -> MotionSequence:
+    """Re-express a y-up motion in the z-up world (+90 degrees about x: y -> z, z -> -y), turning it
+    about the posing body's rest pelvis ``pelvis`` (J0 ``[3]``) so that the posed body turns rigidly."""
+    return seq.rotate_world(Y_UP_TO_Z_UP, pelvis=pelvis)
 
 
-def camera_to_world(seq: MotionSequence, cam2world: np.ndarray) -> MotionSequence:
+def camera_to_world(seq: MotionSequence, cam2world: np.ndarray, pelvis: np.ndarray) -> MotionSequence:
     """Apply a 4x4 camera-to-world matrix ``[R | t]`` to a motion given in camera coordinates.
 
-    The camera is static, so the pivot difference of SMPL's root (see
-    :meth:`MotionSequence.rotate_world`) is a constant shift that the floor absorbs.
+    Exact about the posing body's pelvis (``trans -> R (trans + J0) - J0 + t``, ``pelvis`` = J0):
+    the posed body lands where the source's own body model would put it in the world (PROX-D's
+    scan, EgoBody's scene). The matrix is read from a file, so its rotation part must be a
+    rotation (orthonormal, determinant +1): a scaled, sheared or mirroring matrix is refused.
     """
     cam2world = np.asarray(cam2world, dtype=np.float64)
     if cam2world.shape != (4, 4) or not np.isfinite(cam2world).all():
@@ -46,7 +50,11 @@ def camera_to_world(seq: MotionSequence, cam2world: np.ndarray) -> MotionSequenc
     rotation = cam2world[:3, :3]
     if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4):
         raise SourceError(seq.source, "camera-to-world rotation is not orthonormal (scaled or sheared matrix?)")
-    return seq.rotate_world(rotation, cam2world[:3, 3])
+    det = float(np.linalg.det(rotation))
+    if abs(det - 1.0) > 1e-3:
+        raise SourceError(seq.source, f"camera-to-world rotation has determinant {det:.3f}, not +1 (a reflection, "
+                                      "not a rotation)")
+    return seq.rotate_world(rotation, cam2world[:3, 3], pelvis=pelvis)
 
 
 def rotmats_to_axis_angle(matrices: np.ndarray, source: str) -> np.ndarray:
@@ -129,19 +137,31 @@ def median_up_z(seq: MotionSequence) -> float:
     return float(np.median(body_up(seq)[:, 2]))
 
 
-def check_upright(seq: MotionSequence, path: Path | str, corpus: str, assumption: str, minimum: float = 0.5) -> None:
-    """SourceError unless the body is upright in the z-up world on the whole (median up z >= minimum).
+#: The one upright threshold of every adapter whose release does not state its up axis (or whose
+#: frame conversion is inferred): over the frames of a sequence, the median tilt of the body's up
+#: axis (SMPL +y) from world +z must be at most this many degrees. People stand, walk, sit or
+#: reach in these corpora; a wrong up-axis guess tilts them by 90 or 180 degrees.
+MAX_TILT_DEGREES = 30.0
 
-    For corpora whose up axis is not documented: a wrong guess fails loudly, naming where the
-    body's up axis points instead.
+
+def check_upright(seq: MotionSequence, path: Path | str, corpus: str, assumption: str,
+                  max_tilt: float = MAX_TILT_DEGREES) -> float:
+    """SourceError unless the body is upright in the z-up world on the whole: the median over frames
+    of its up axis' z component is at least ``cos(max_tilt)``. Returns that median.
+
+    For corpora whose up axis is not documented (or whose conversion is inferred): a wrong guess
+    fails loudly, naming where the body's up axis points instead and the assumption made.
     """
-    if median_up_z(seq) >= minimum:
-        return
+    upright = median_up_z(seq)
+    if upright >= np.cos(np.radians(max_tilt)) - 1e-9:
+        return upright
     up = body_up(seq).mean(axis=0)
     norm = max(float(np.linalg.norm(up)), 1e-9)
     axis = int(np.argmax(np.abs(up)))
     sign = "+" if up[axis] >= 0 else "-"
-    raise SourceError(path, f"body is not upright in the assumed z-up world: its mean up direction is "
+    tilt = float(np.degrees(np.arccos(np.clip(upright, -1.0, 1.0))))
+    raise SourceError(path, f"body is not upright in the assumed z-up world (median tilt {tilt:.0f} degrees from +z, "
+                            f"at most {max_tilt:g} allowed): its mean up direction is "
                             f"{np.round(up / norm, 2).tolist()}, closest to world {sign}{'xyz'[axis]} "
                             f"({corpus} up axis {assumption})")
 
@@ -150,8 +170,11 @@ def check_upright(seq: MotionSequence, path: Path | str, corpus: str, assumption
 
 #: Interior gaps up to this long (seconds) are interpolated; longer gaps split the sequence.
 MAX_FILL_SECONDS = 0.2
-#: A sequence keeps at least this fraction of its frames, or it fails ("too many missing frames").
+#: A capture keeps at least this fraction of its frames, or it fails ("too many missing frames").
 MIN_VALID_FRACTION = 0.5
+#: A run between two long gaps is kept (as a sequence of its own) if it lasts at least this long
+#: (seconds; and at least 2 frames); shorter runs are dropped and counted.
+MIN_RUN_SECONDS = 0.3
 
 
 def param_vector(params: dict, key: str, width: int, path: Path) -> np.ndarray:
@@ -162,50 +185,77 @@ def param_vector(params: dict, key: str, width: int, path: Path) -> np.ndarray:
     return array[0]
 
 
+@dataclass
+class FrameRun:
+    """One gap-free stretch of a per-frame capture: ``poses [T, 52, 3]``, ``trans [T, 3]``, the
+    usable slots it holds (``kept``, first and last included) and a JSON-able ``report``."""
+
+    poses: np.ndarray
+    trans: np.ndarray
+    kept: list[int]
+    report: dict
+
+    @property
+    def first(self) -> int:
+        return self.kept[0]
+
+    def run_meta(self, runs: int) -> dict:
+        """Meta of this run's sequence: its report, plus ``run`` (the first slot, which makes the
+        sequence id unique and independent of the other runs) when the capture split in ``runs > 1``."""
+        return {**self.report, "runs_in_capture": runs, **({"run": int(self.first)} if runs > 1 else {})}
+
+
 def assemble_frames(folder: Path | str, slots: int, frames: dict[int, tuple[np.ndarray, np.ndarray]], fps: float,
-                    max_fill_seconds: float = MAX_FILL_SECONDS,
-                    min_fraction: float = MIN_VALID_FRACTION) -> tuple[np.ndarray, np.ndarray, list[int], dict]:
-    """Join per-frame fits on a regular time grid into one gap-free motion.
+                    max_fill_seconds: float = MAX_FILL_SECONDS, min_fraction: float = MIN_VALID_FRACTION,
+                    min_run_seconds: float = MIN_RUN_SECONDS) -> list[FrameRun]:
+    """Join per-frame fits on a regular time grid into gap-free runs, one sequence each.
 
     ``frames`` maps a slot (frame index from 0 to ``slots - 1`` on the ``fps`` grid) to its
     ``(poses [52, 3], trans [3])``; absent slots are missing or invalid frames. Leading and trailing
     gaps are trimmed, interior gaps of at most ``max_fill_seconds`` are filled (slerp per joint,
-    linear translation), and at a longer gap only the longest run is kept. Returns ``poses [T, 52,
-    3]``, ``trans [T, 3]``, the kept slots and a JSON-able report; raises SourceError naming
-    ``folder`` when fewer than ``min_fraction`` of the slots survive.
+    linear translation), and a longer gap splits the capture: every run of at least
+    ``min_run_seconds`` (and 2 frames) is returned, in time order; shorter ones are dropped
+    (``frames_dropped`` in each run's report). Raises SourceError naming ``folder`` when fewer than
+    ``min_fraction`` of the slots have a fit, or no run is long enough.
     """
     valid = sorted(k for k in frames if 0 <= k < slots)
     if len(valid) < 2 or len(valid) < min_fraction * slots:
         raise SourceError(folder, f"too many missing frames: only {len(valid)} of {slots} frames have a usable fit")
     max_fill = int(np.floor(max_fill_seconds * fps + 1e-9))
-    runs, start = [], valid[0]
+    min_run = max(2, int(np.ceil(min_run_seconds * fps - 1e-9)))
+    spans, start = [], valid[0]
     for a, b in itertools.pairwise(valid):
         if b - a - 1 > max_fill:
-            runs.append((start, a))
+            spans.append((start, a))
             start = b
-    runs.append((start, valid[-1]))
-    first, last = max(runs, key=lambda run: run[1] - run[0])
-    span = last - first + 1
-    if span < 2 or span < min_fraction * slots:
-        raise SourceError(folder, f"too many missing frames: the longest run without a gap over {max_fill} frames "
-                                  f"covers {span} of {slots} frames")
-    kept = [k for k in valid if first <= k <= last]
-    poses = np.zeros((span, NUM_POSE_JOINTS, 3), dtype=np.float64)
-    trans = np.zeros((span, 3), dtype=np.float64)
-    for k in kept:
-        poses[k - first], trans[k - first] = frames[k]
-    filled = 0
-    for a, b in itertools.pairwise(kept):
-        if b - a > 1:
-            quats = axis_angle_to_quat(np.stack([poses[a - first], poses[b - first]]))
-            for k in range(a + 1, b):
-                w = (k - a) / (b - a)
-                poses[k - first] = quat_to_axis_angle(quat_slerp(quats[0], quats[1], np.full(NUM_POSE_JOINTS, w)))
-                trans[k - first] = (1 - w) * trans[a - first] + w * trans[b - first]
-                filled += 1
-    report = {"frames_expected": int(slots), "frames_usable": len(valid), "frames_filled": filled,
-              "frames_dropped": int(len(valid) - len(kept)), "kept_slots": [int(first), int(last)]}
-    return poses, trans, kept, report
+    spans.append((start, valid[-1]))
+    long_enough = [(a, b) for a, b in spans if b - a + 1 >= min_run]
+    if not long_enough:
+        longest = max(b - a + 1 for a, b in spans)
+        raise SourceError(folder, f"too many missing frames: no run without a gap over {max_fill} frames lasts "
+                                  f"{min_run} frames (the longest covers {longest} of {slots} frames)")
+    dropped = sum(1 for k in valid if not any(a <= k <= b for a, b in long_enough))
+    runs = []
+    for first, last in long_enough:
+        span = last - first + 1
+        kept = [k for k in valid if first <= k <= last]
+        poses = np.zeros((span, NUM_POSE_JOINTS, 3), dtype=np.float64)
+        trans = np.zeros((span, 3), dtype=np.float64)
+        for k in kept:
+            poses[k - first], trans[k - first] = frames[k]
+        filled = 0
+        for a, b in itertools.pairwise(kept):
+            if b - a > 1:
+                quats = axis_angle_to_quat(np.stack([poses[a - first], poses[b - first]]))
+                for k in range(a + 1, b):
+                    w = (k - a) / (b - a)
+                    poses[k - first] = quat_to_axis_angle(quat_slerp(quats[0], quats[1], np.full(NUM_POSE_JOINTS, w)))
+                    trans[k - first] = (1 - w) * trans[a - first] + w * trans[b - first]
+                    filled += 1
+        report = {"frames_expected": int(slots), "frames_usable": len(valid), "frames_filled": filled,
+                  "frames_dropped": int(dropped), "kept_slots": [int(first), int(last)]}
+        runs.append(FrameRun(poses, trans, kept, report))
+    return runs
 
 
 def pca_hand_frame(root_orient: np.ndarray, body_pose: np.ndarray) -> np.ndarray:

@@ -25,15 +25,15 @@ The two persons of a recording are separate sources (each its own folder) and sh
 **Unconfirmed:** the up axis of the scene-mesh frame. The best evidence (a third-party
 ProtoMotions converter that finds the scanned floor from faces with normal ``n_y > 0.9``) says
 y-up, so we apply ``kinect12_to_world`` and then y-up -> z-up. As a guard the adapter fails a
-sequence whose body is not mostly upright after that (median of the body's up axis along world z
-below :data:`MIN_UPRIGHT`), naming the convention, instead of storing people lying sideways.
+sequence whose body is not upright after that (:func:`~.common.check_upright`, the threshold all
+adapters share), naming the convention, instead of storing people lying sideways.
 
 Hands: PCA coefficients cannot be decoded without the licensed SMPL-X model; we pose
 :func:`~.common.relaxed_hand_pose`. Missing or non-finite frames are handled as in
 :func:`.common.assemble_frames` (short gaps interpolated, too many -> SourceError naming the
 folder). Betas (fitted per frame) are averaged. The SMPL fits (``smpl_*``) duplicate the SMPL-X
-ones and are not read. The pelvis-pivot shift of the rigid transform is a constant, absorbed by
-the floor (see :func:`~.common.camera_to_world`).
+ones and are not read. Both frame changes turn the body about the posing body's rest pelvis
+(:func:`~.common.camera_to_world`), so a stored motion lies in the scene mesh's frame (z up).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from mob_builder.corpora.base import CorpusAdapter, guarded_read, register_corpu
 from mob_builder.corpora.common import (
     assemble_frames,
     camera_to_world,
-    median_up_z,
+    check_upright,
     read_pca_fit,
     require,
     y_up_to_z_up,
@@ -58,9 +58,6 @@ from mob_builder.errors import SourceError
 from mob_builder.motion import MotionSequence
 
 FPS = 30.0
-#: After the conversion the median over frames of the body's up axis (SMPL +y) along world z
-#: must reach this (1 = upright): a lower value means the scene frame is not y-up.
-MIN_UPRIGHT = 0.3
 ROLES = ("interactee", "camera_wearer")
 FOLDER = re.compile(r"^smplx_(interactee|camera_wearer)(?:_(train|val|test))?$")
 #: The fits of one person's ``body_idx_<i>`` folder.
@@ -153,21 +150,21 @@ class EgobodyAdapter(CorpusAdapter):
                 nonfinite += 1
                 continue  # a NaN/inf fit: handled as a gap
             frames[number - start], betas[number - start] = fit[:2], fit[2]
-        poses, trans, kept, report = assemble_frames(folder, end - start + 1, frames, FPS)
-        shapes = np.stack([betas[k] for k in kept])
-
-        seq = self.sequence(
-            folder, root, poses=poses, trans=trans, betas=shapes.mean(axis=0), gender=gender,
-            meta={"capture": recording, "role": role, "body_idx": body_idx, "split": split or "", "scene": scene,
-                  "first_frame": start + kept[0], "frames_nonfinite": nonfinite,
-                  "hands": "relaxed (PCA coefficients not decoded)",
-                  "betas_std_max": float(shapes.std(axis=0).max()), **report},
-        )
-        seq = y_up_to_z_up(camera_to_world(seq, kinect_to_world))
-        upright = median_up_z(seq)
-        if upright < MIN_UPRIGHT:
-            raise SourceError(folder, f"body is not upright after kinect12_to_world and y-up -> z-up (median up "
-                                      f"component {upright:.2f}): the scene frame of {calib_path.name} is not y-up "
-                                      "as assumed")
-        seq.meta["median_up_z"] = upright
-        return [seq]
+        runs = assemble_frames(folder, end - start + 1, frames, FPS)
+        out = []
+        for run in runs:  # each gap-free run is a sequence; all share the recording's capture (split)
+            shapes = np.stack([betas[k] for k in run.kept])
+            seq = self.sequence(
+                folder, root, poses=run.poses, trans=run.trans, betas=shapes.mean(axis=0), gender=gender,
+                meta={"capture": recording, "role": role, "body_idx": body_idx, "split": split or "", "scene": scene,
+                      "first_frame": start + run.first, "frames_nonfinite": nonfinite,
+                      "hands": "relaxed (PCA coefficients not decoded)",
+                      "betas_std_max": float(shapes.std(axis=0).max()), **run.run_meta(len(runs))},
+            )
+            pelvis = self.rest_pelvis(seq)
+            seq = y_up_to_z_up(camera_to_world(seq, kinect_to_world, pelvis), pelvis)
+            seq.meta["median_up_z"] = check_upright(
+                seq, folder, self.name, f"inferred y for the scene frame of {calib_path.name} (kinect12_to_world, "
+                                        "then y-up -> z-up)")
+            out.append(seq)
+        return out

@@ -21,8 +21,9 @@ Only ``train/`` has SMPL-X ground truth (``test/`` ships none). SMPL-X neutral, 
 ``vertices_in_world=True`` through the camera extrinsics). No source states its up axis; we take
 it as z-up like CHI3D's (same lab, capture system and format; BUDDI's CHI3D loader rotates +z to
 the camera's -y), so the parameters are used unchanged. ``meta["body_up"]`` is the mean direction
-of the pelvis' up axis in that frame, to check the assumption on real data (about ``[0, 0, 1]``
-for upright exercises).
+of the pelvis' up axis in that frame, and a sequence whose body is not upright in it fails
+(:func:`~.common.check_upright`, the threshold every adapter shares, naming where its up axis
+points).
 
 **Frame rate (unconfirmed).** Not stored or stated in the toolbox; a third-party Fit3D loader
 defaults to 50 fps (the paper's capture rate as remembered, not verified):
@@ -38,6 +39,7 @@ import numpy as np
 
 from mob_builder.corpora.base import CorpusAdapter, guarded_read, register_corpus
 from mob_builder.corpora.common import (
+    check_upright,
     frames_array,
     mean_betas,
     require,
@@ -105,4 +107,5 @@ class Fit3dAdapter(CorpusAdapter):
             meta={"source_fps": fps, "fps_assumed": True, "betas_spread": spread,
                   "body_up": [round(float(v), 4) for v in body_up]},
         )
+        seq.meta["median_up_z"] = check_upright(seq, path, self.name, "assumed z like CHI3D's (unconfirmed)")
         return [seq]

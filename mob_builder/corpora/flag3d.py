@@ -21,14 +21,17 @@ the rest pelvis ``j0``, then ``Rh`` turns the result about the *origin*. In stan
 * ``transl = Th + R(Rh) @ j0 - j0``.
 
 The second term changes with ``Rh`` from frame to frame, so it is not a constant the floor could
-absorb (mmhuman3d's shortcut ``transl = Th`` is off by up to ~0.3 m). ``j0`` needs the licensed
-SMPL model and the betas; we use the rest pelvis of SMPL at zero betas
-(:data:`SMPL_REST_PELVIS`), which leaves an error of ``(R(Rh) - I) (j0(betas) - j0(0))``,
-a few millimetres for FLAG3D's body shapes.
+absorb (mmhuman3d's shortcut ``transl = Th`` is off by up to ~0.3 m). ``j0`` is the pelvis of the
+body at the file's betas: the adapter takes the posing body's own J0(betas)
+(:meth:`~.base.CorpusAdapter.rest_pelvis`; exact when FLAG3D is posed with SMPL from
+``--model-dir``), through the same frame change every adapter uses
+(:meth:`~mob_builder.motion.MotionSequence.rotate_world` with a per-frame rotation).
 
 **World frame (unconfirmed).** mmhuman3d treats ``Rh/Th`` as the mocap world (it projects them
 with each camera's extrinsics) and FLAG3D's 3D keypoints are z-up metres, so we take the
-parameters as z-up metres and leave them in place.
+parameters as z-up metres and leave them in place. No source states the axis, so a sequence
+whose body is not upright in that frame fails (:func:`~.common.check_upright`, naming where its
+up axis points).
 
 **Frame rate (unconfirmed).** Not stored; mmhuman3d's converter says ``fps=30`` for the video
 whose frame count equals ``T``: :attr:`Flag3dAdapter.native_fps` = 30.
@@ -47,26 +50,11 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.corpora.base import CorpusAdapter, register_corpus
-from mob_builder.corpora.common import frames_array, mean_betas, require
+from mob_builder.corpora.common import check_upright, frames_array, mean_betas, require
 from mob_builder.corpora.readers import load_joblib
 from mob_builder.errors import SkippedSource, SourceError
 from mob_builder.motion import MotionSequence, from_flat_poses
-from mob_builder.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-
-#: Rest-pose pelvis J0 of SMPL at zero betas (metres, SMPL's y-up body frame).
-SMPL_REST_PELVIS = np.array([-0.001795, -0.223333, 0.028219])
-
-def easymocap_to_smpl(root_slot: np.ndarray, rh: np.ndarray, th: np.ndarray,
-                      pelvis: np.ndarray = SMPL_REST_PELVIS) -> tuple[np.ndarray, np.ndarray]:
-    """EasyMocap ``(poses[:, :3], Rh, Th)`` -> standard SMPL ``(global_orient, transl)``, ``[T, 3]`` each.
-
-    ``verts = R(Rh) (R0 (v - j0) + j0) + Th = R(Rh) R0 (v - j0) + j0 + (Th + R(Rh) j0 - j0)``.
-    """
-    rh_matrix = axis_angle_to_matrix(rh)
-    orient = matrix_to_axis_angle(rh_matrix @ axis_angle_to_matrix(root_slot))
-    transl = th + rh_matrix @ pelvis - pelvis
-    return orient, transl
-
+from mob_builder.rotations import axis_angle_to_matrix
 
 @register_corpus
 class Flag3dAdapter(CorpusAdapter):
@@ -91,17 +79,18 @@ class Flag3dAdapter(CorpusAdapter):
         if not (poses.shape[0] == rh.shape[0] == th.shape[0]):
             raise SourceError(path, f"frame counts differ: poses {poses.shape[0]}, Rh {rh.shape[0]}, Th {th.shape[0]}")
         betas, _ = mean_betas(shapes, poses.shape[0], path)  # released as [1, 10]
-        orient, transl = easymocap_to_smpl(poses[:, :3], rh, th)
-        flat = poses.copy()
-        flat[:, :3] = orient
         fps = float(self.native_fps)
-        seq = self.sequence(
+        # EasyMocap's body: the root slot turns lbs(poses, shapes) about its pelvis J0(betas), with
+        # no translation; then Rh/Th move that body as a whole, per frame (p -> R(Rh) p + Th)
+        body = self.sequence(
             path, root,
-            poses=from_flat_poses(flat, self.family, str(path)),
-            trans=transl,
+            poses=from_flat_poses(poses, self.family, str(path)),
+            trans=np.zeros_like(th),
             betas=betas,
             gender="neutral",  # not stored; mmhuman3d poses FLAG3D with the neutral SMPL
             meta={"source_fps": fps, "fps_assumed": True, "convention": "easymocap Rh/Th (inferred)",
                   "root_slot_max_angle": float(np.linalg.norm(poses[:, :3], axis=1).max())},
         )
+        seq = self.change_frame(body, axis_angle_to_matrix(rh), th)
+        seq.meta["median_up_z"] = check_upright(seq, path, self.name, "assumed z (mocap world, unconfirmed)")
         return [seq]

@@ -20,10 +20,11 @@ official loaders, which feed it to SMPL-X / reshape it to 21 joints: 69 is rejec
 Persons with ``is_valid_smplx`` false carry no SMPL-X parameters and are skipped. The persons of
 one sequence share a camera, so ``meta["capture"]`` is the sequence name. mmhuman3d's internal
 flat layout ``annotations_{single,multiple}_person/seq_XXXXXXXX_PPPPPP.npz`` is read too.
-The PCA hands cannot be decoded without the licensed SMPL-X basis: v2 hands are posed
-:func:`~mob_builder.corpora.common.relaxed_hand_pose` (the official loader uses
-``flat_hand_mean=True``, so zero coefficients would be a flat hand; the fitted hands are lost
-either way). Jaw, eyes and expression are not stored.
+The PCA hands cannot be decoded without the licensed SMPL-X basis. The official loader
+(``gta-human_v2/visualizer_3d.py``) builds SMPL-X with ``flat_hand_mean=True``, so zero
+coefficients are a flat hand, and that is how v2 hands are posed (not SMPL-X's relaxed mean,
+which is the zero of ``flat_hand_mean=False`` fits such as PROX-D's and EgoBody's). Jaw, eyes and
+expression are not stored.
 
 Betas are stored per frame; we keep their mean over the sequence (``meta["betas_spread"]`` is
 the largest per-coefficient standard deviation).
@@ -51,7 +52,6 @@ from mob_builder.corpora.common import (
     OPENCV_TO_Y_UP,
     frames_array,
     mean_betas,
-    relaxed_hand_pose,
     require,
     y_up_to_z_up,
 )
@@ -123,7 +123,8 @@ class GtaHumanAdapter(CorpusAdapter):
             meta={"source_fps": fps, "fps_assumed": True, "frame": "opencv camera (gravity only approximately -z)",
                   **meta},
         )
-        return y_up_to_z_up(camera.rotate_world(OPENCV_TO_Y_UP))
+        pelvis = self.rest_pelvis(camera)
+        return y_up_to_z_up(camera.rotate_world(OPENCV_TO_Y_UP, pelvis=pelvis), pelvis)
 
     def _read_v1(self, path: Path, root: Path) -> MotionSequence:
         data = load_pickle(path, expect=dict)
@@ -142,9 +143,11 @@ class GtaHumanAdapter(CorpusAdapter):
         if not bool(valid):
             raise SkippedSource(path, "is_valid_smplx is false: no SMPL-X parameters for this person")
         orient, body, transl, betas, spread = self._params(data, path, 63)
-        hands = np.broadcast_to(relaxed_hand_pose().reshape(1, 90), (orient.shape[0], 90))
+        # the official loader's SMPL-X has flat_hand_mean=True: zero PCA coefficients are a flat hand,
+        # which is what we pose (the coefficients themselves need the licensed basis)
+        hands = np.zeros((orient.shape[0], 90))
         flat = np.concatenate([orient, body, hands], axis=1)  # [n, 156]: root, body, both hands
         meta = {"release": "v2", "capture": capture, "person_id": person, "betas_spread": spread,
-                "hands": "relaxed (PCA coefficients not decoded)",
+                "hands": "flat (flat_hand_mean=True as the official loader; PCA coefficients not decoded)",
                 "is_male": bool(_scalar(data.get("is_male", False)))}
         return self._sequence(path, root, flat, "smplx", transl, betas, meta)

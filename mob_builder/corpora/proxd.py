@@ -24,11 +24,14 @@ those coefficients are centred on). Betas are fitted per frame; we store their m
 Missing frames (no ``000.pkl``, or a frame number absent from the sequence) and non-finite fits
 occur (HuMoR: "No PROX results exist", "PROX results nan"). They are handled by
 :func:`~.common.assemble_frames`: leading/trailing ones are trimmed, interior gaps up to
-:data:`MAX_FILL_SECONDS` are slerp-interpolated, at a longer gap the longest clean run is kept,
-and a recording with fewer than :data:`MIN_VALID_FRACTION` usable frames fails, naming its folder.
+:data:`MAX_FILL_SECONDS` are slerp-interpolated, a longer gap splits the recording into runs
+(every run of at least :data:`~.common.MIN_RUN_SECONDS` is a sequence of its own, id
+``...#0@<first slot>``, all in the recording's split), and a recording with fewer than
+:data:`MIN_VALID_FRACTION` usable frames fails, naming its folder.
 
-The SMPL root turns about the pelvis, so the exact camera-to-world change shifts ``transl`` by the
-constant ``(R - I) J0``; :func:`~.common.camera_to_world` leaves that to the per-sequence floor.
+The SMPL root turns about the pelvis, so the camera-to-world change is made about the posing
+body's rest pelvis J0 (``transl -> R (transl + J0) - J0 + t``, :func:`~.common.camera_to_world`):
+a stored motion lies in its scan's frame, where the released scan can be overlaid.
 """
 
 from __future__ import annotations
@@ -95,14 +98,16 @@ class ProxdAdapter(CorpusAdapter):
                 nonfinite += 1
                 continue  # a NaN/inf fit: handled as a gap
             frames[number - first], betas[number - first] = fit[:2], fit[2]
-        poses, trans, kept, report = assemble_frames(folder, slots, frames, FPS)
-        shapes = np.stack([betas[k] for k in kept])
-
-        seq = self.sequence(
-            folder, root, poses=poses, trans=trans, betas=shapes.mean(axis=0),
-            gender="female" if subject in FEMALE_SUBJECTS else "male",
-            meta={"scene": scene, "subject": subject, "first_frame": first + kept[0],
-                  "frames_nonfinite": nonfinite, "hands": "relaxed (PCA coefficients not decoded)",
-                  "betas_std_max": float(shapes.std(axis=0).max()), **report},
-        )
-        return [camera_to_world(seq, cam2world)]
+        runs = assemble_frames(folder, slots, frames, FPS)
+        out = []
+        for run in runs:  # each gap-free run of the recording is a sequence (same capture: same split)
+            shapes = np.stack([betas[k] for k in run.kept])
+            seq = self.sequence(
+                folder, root, poses=run.poses, trans=run.trans, betas=shapes.mean(axis=0),
+                gender="female" if subject in FEMALE_SUBJECTS else "male",
+                meta={"scene": scene, "subject": subject, "first_frame": first + run.first,
+                      "frames_nonfinite": nonfinite, "hands": "relaxed (PCA coefficients not decoded)",
+                      "betas_std_max": float(shapes.std(axis=0).max()), **run.run_meta(len(runs))},
+            )
+            out.append(camera_to_world(seq, cam2world, self.rest_pelvis(seq)))
+        return out

@@ -100,4 +100,4 @@ class SmplxDictAdapter(CorpusAdapter):
         seq = self.sequence(path, root, poses=poses, trans=transl, betas=betas, gender=gender, fps=rate,
                             meta={"source_fps": rate, "up": self.up, "hands": hands,
                                   "fps_stored": any(k in data for k in RATE_KEYS)})
-        return [y_up_to_z_up(seq) if self.up == "y" else seq]
+        return [y_up_to_z_up(seq, self.rest_pelvis(seq)) if self.up == "y" else seq]

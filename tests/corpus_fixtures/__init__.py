@@ -17,6 +17,7 @@ import importlib
 import pkgutil
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,23 @@ from mob_builder.rotations import (
     body_root_rotation,
     matrix_to_axis_angle,
 )
+
+
+#: Forward frame changes, written here from the releases' own statements (not taken from the
+#: adapters, so that a wrong constant in an adapter fails the contract test).
+#: z-up world -> a y-up frame (y is world +z, z is world -y; "Y up, -Z forward" frames face +y).
+WORLD_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+#: y-up frame -> OpenCV camera axes (x right, y down, z forward): y and z flip.
+Y_UP_TO_OPENCV = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+@lru_cache(maxsize=1)
+def posing_pelvis() -> np.ndarray:
+    """J0 ``[3]`` of the body the adapters pose with by default (the mannequin): the pivot that makes
+    a fixture's frame change exact (``Reference.transformed``), read from the body model itself."""
+    from mob_builder.body.mannequin_body import MannequinBody
+
+    return np.asarray(MannequinBody().rest_pelvis(None), dtype=np.float64)
 
 
 @dataclass
@@ -66,9 +84,12 @@ class Reference:
         return axis_angle_to_matrix(self.global_orient)
 
     def transformed(self, rotation: np.ndarray, translation=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
-        """(global_orient, transl) after the world change ``p -> R p + t`` (e.g. world -> camera)."""
+        """(global_orient, transl) after the world change ``p -> R p + t`` (e.g. world -> camera),
+        exact for the posed body: its pelvis ``transl + J0`` maps to ``R (transl + J0) + t``, with
+        J0 of the default posing body (:func:`posing_pelvis`), so every vertex maps by ``R v + t``."""
         orient = matrix_to_axis_angle(rotation @ self.orient_matrices())
-        transl = self.transl @ rotation.T + np.asarray(translation)
+        j0 = posing_pelvis()
+        transl = (self.transl + j0) @ np.asarray(rotation).T + np.asarray(translation) - j0
         return orient, transl
 
 

@@ -12,10 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import WORLD_TO_Y_UP, CorpusFixture, Reference, walking_reference, write_pickle
 
-Z_UP_TO_Y_UP = Y_UP_TO_Z_UP.T
+Z_UP_TO_Y_UP = WORLD_TO_Y_UP
 NAMES = ("gBR_sBM_cAll_d04_mBR0_ch01", "gJS_sFM_cAll_d02_mJS3_ch04")
 IGNORED = "gLH_sBM_cAll_d16_mLH1_ch03"
 

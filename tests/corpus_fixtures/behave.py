@@ -20,14 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
+from tests.corpus_fixtures import WORLD_TO_Y_UP, Y_UP_TO_OPENCV, CorpusFixture, Reference, walking_reference
 from tests.corpus_fixtures.proxd import midpoint_frame
 
 FPS = 30.0
 RELEASE = "behave-30fps-params-v1"
-#: z-up world -> k1 camera (OpenCV): the inverse of the adapter's flip then y-up -> z-up.
-WORLD_TO_CAMERA = (Y_UP_TO_Z_UP @ np.diag([1.0, -1.0, -1.0])).T
+#: z-up world -> k1 camera (OpenCV): y-up frame, then its y and z flipped (BEHAVE issue #32).
+WORLD_TO_CAMERA = Y_UP_TO_OPENCV @ WORLD_TO_Y_UP
 
 
 def references(rng: np.random.Generator) -> list[list[Reference]]:

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
+from tests.corpus_fixtures import WORLD_TO_Y_UP, CorpusFixture, Reference, walking_reference
 
 FPS = 120.0
 
@@ -24,7 +23,7 @@ def references(rng: np.random.Generator) -> list[list[Reference]]:
 
 def _write(folder: Path, ref: Reference, width: int = 165, rate: object = None, drop: str = "") -> Path:
     folder.mkdir(parents=True, exist_ok=True)
-    orient, trans = ref.transformed(Y_UP_TO_Z_UP.T)  # z-up world -> the release's y-up frame
+    orient, trans = ref.transformed(WORLD_TO_Y_UP)  # z-up world -> the release's y-up frame
     poses = ref.flat(width)
     poses[:, :3] = orient
     arrays = dict(gender=np.array(ref.gender), mocap_frame_rate=np.array(ref.fps if rate is None else rate),

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.rotations import Y_UP_TO_Z_UP, axis_angle_to_matrix
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
+from mob_builder.rotations import axis_angle_to_matrix
+from tests.corpus_fixtures import WORLD_TO_Y_UP, CorpusFixture, Reference, walking_reference
 from tests.corpus_fixtures.proxd import midpoint_frame
 
 FPS = 30.0
@@ -83,7 +83,7 @@ def write_person(root: Path, rec: str, role: str, body_idx: int, ref: Reference,
                  skip=(), edit=None) -> Path:
     rng = np.random.default_rng(11)
     scene_to_cam = np.linalg.inv(matrix)
-    world_to_scene = Y_UP_TO_Z_UP.T  # z-up world -> y-up scene
+    world_to_scene = WORLD_TO_Y_UP  # z-up world -> y-up scene
     rotation = scene_to_cam[:3, :3] @ world_to_scene
     orient, transl = ref.transformed(rotation, scene_to_cam[:3, 3])
     folder = root / f"smplx_{role}_train" / rec / f"body_idx_{body_idx}"

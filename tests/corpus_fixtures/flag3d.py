@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.corpora.flag3d import SMPL_REST_PELVIS
 from mob_builder.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, posing_pelvis, Reference, walking_reference
 
 FPS = 30.0
 
@@ -69,13 +68,18 @@ def joblib_dump(value: dict, path: Path, protocol: int = pickle.DEFAULT_PROTOCOL
     return path
 
 
-def encode(ref: Reference, root_slot: np.ndarray | None = None) -> dict:
-    """The reference in EasyMocap's Rh/Th convention (float32, as released)."""
+def encode(ref: Reference, root_slot: np.ndarray | None = None, pelvis: np.ndarray | None = None) -> dict:
+    """The reference in EasyMocap's Rh/Th convention (float32, as released).
+
+    EasyMocap poses ``R(Rh) lbs(poses, shapes) + Th``: lbs leaves the pelvis at J0(shapes), so the
+    posed pelvis is ``R(Rh) J0 + Th``, and it must be the reference's ``transl + J0``. ``pelvis``:
+    J0 of the body at these betas (default: the default posing body's, :func:`posing_pelvis`)."""
     t = ref.num_frames
+    j0 = posing_pelvis() if pelvis is None else np.asarray(pelvis, dtype=np.float64)
     orient = ref.orient_matrices()
     slot = np.zeros((t, 3)) if root_slot is None else np.broadcast_to(root_slot, (t, 3))
     rh_matrix = orient @ np.swapaxes(axis_angle_to_matrix(slot), -1, -2)
-    th = ref.transl - rh_matrix @ SMPL_REST_PELVIS + SMPL_REST_PELVIS
+    th = ref.transl + j0 - rh_matrix @ j0
     poses = np.concatenate([slot, ref.body_pose.reshape(t, 63), np.zeros((t, 6))], axis=1)
     return {"poses": poses.astype(np.float32), "shapes": ref.betas[None].astype(np.float32),
             "Rh": matrix_to_axis_angle(rh_matrix).astype(np.float32), "Th": th.astype(np.float32)}

@@ -15,25 +15,25 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.corpora.common import OPENCV_TO_Y_UP
-from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import WORLD_TO_Y_UP, Y_UP_TO_OPENCV, CorpusFixture, Reference, walking_reference, write_pickle
 
 FPS = 15.0
 
-#: Camera to (z-up) world rotation of the adapter, and where the fixture's camera stands.
-CAMERA_TO_WORLD = Y_UP_TO_Z_UP @ OPENCV_TO_Y_UP
-CAMERA_POSITION = np.array([0.3, -0.7, 0.5])
+#: Camera (OpenCV) to z-up world: the inverse of world -> y-up -> OpenCV. No extrinsics are released,
+#: so the world of a GTA-Human sequence is its camera's frame turned z-up (camera at the origin);
+#: the walks start a few metres in front of it (world +y is the camera's forward axis).
+CAMERA_TO_WORLD = (Y_UP_TO_OPENCV @ WORLD_TO_Y_UP).T
 
 
 def references(rng: np.random.Generator) -> list[list[Reference]]:
-    return [[walking_reference(rng, FPS, 30, "male", 10)], [walking_reference(rng, FPS, 20, "female", 10)]]
+    return [[walking_reference(rng, FPS, 30, "male", 10, start=(0.3, 3.0))],
+            [walking_reference(rng, FPS, 20, "female", 10, start=(-0.5, 4.0))]]
 
 
 def to_camera(ref: Reference) -> tuple[np.ndarray, np.ndarray]:
     """(global_orient, transl) of the reference in the fixture camera's OpenCV frame."""
     world_to_camera = CAMERA_TO_WORLD.T
-    return ref.transformed(world_to_camera, -world_to_camera @ CAMERA_POSITION)
+    return ref.transformed(world_to_camera)
 
 
 def _common(ref: Reference, rng: np.random.Generator) -> dict:

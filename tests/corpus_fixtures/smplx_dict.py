@@ -9,8 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.rotations import Y_UP_TO_Z_UP
-from tests.corpus_fixtures import CorpusFixture, Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import WORLD_TO_Y_UP, CorpusFixture, Reference, walking_reference, write_pickle
 
 
 def references(rng: np.random.Generator) -> list[list[Reference]]:
@@ -20,7 +19,7 @@ def references(rng: np.random.Generator) -> list[list[Reference]]:
 
 
 def _dump(path: Path, ref: Reference, fps_key: bool) -> Path:
-    to_y_up = Y_UP_TO_Z_UP.T  # z-up world -> the file's y-up frame
+    to_y_up = WORLD_TO_Y_UP  # z-up world -> the file's y-up frame
     orient, transl = ref.transformed(to_y_up)
     t = ref.num_frames
     data = {
