@@ -10,7 +10,8 @@ folder, beside a ``.bvh`` and ``vr_data.json`` that we do not need) with AMASS-s
 * ``poses`` ``[N, D]`` axis-angle: the renderer takes ``[:, 0:3]`` root, ``[:, 3:66]`` body and
   ``[:, -90:]`` both hands (full 15 joints each, not PCA). ``D`` is unconfirmed: 165 (SMPL-X
   with jaw and eyes at 66:75) is expected and 156 is accepted; the same slices are used;
-* ``trans`` ``[N, 3]`` metres; ``betas`` ``[B]`` (one set; B unconfirmed, MoSh uses 16);
+* ``trans`` ``[N, 3]`` metres; ``betas`` ``[B]`` (one set; B unconfirmed, MoSh uses 16), absent
+  where MoSh++ fitted a personal ``v_template`` (then the sequence has no betas);
 * ``gender`` a string scalar (the renderer's model folder name); ``mocap_frame_rate`` the rate,
   read from each file.
 
@@ -71,7 +72,10 @@ class CircleAdapter(CorpusAdapter):
         trans = frames_array(require(arrays, "trans", path), path, "trans", 3)
         if trans.shape[0] != poses.shape[0]:
             raise SourceError(path, f"frame counts differ: poses {poses.shape[0]}, trans {trans.shape[0]}")
-        betas = frames_array(require(arrays, "betas", path), path, "betas").reshape(-1)
+        if "betas" not in arrays and "v_template" in arrays.members:  # MoSh++ fitted a personal template
+            betas = np.zeros(0)
+        else:
+            betas = frames_array(require(arrays, "betas", path), path, "betas").reshape(-1)
         fps = circle_frame_rate(arrays, path)
         flat = np.concatenate([poses[:, :66], poses[:, -90:]], axis=1)  # the renderer's slices
         y_up = self.sequence(
