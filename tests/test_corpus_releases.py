@@ -33,6 +33,7 @@ from tests.corpus_fixtures import flag3d as flag3d_fixture
 from tests.corpus_fixtures import gta_human as gta_fixture
 from tests.corpus_fixtures import proxd as proxd_fixture
 from tests.corpus_fixtures import samp as samp_fixture
+from tests.corpus_fixtures.amass import mosh_amass_npz
 
 
 def rot_close(got, want, atol=1e-4):
@@ -49,40 +50,6 @@ def in_frame(ref: Reference, rotation: np.ndarray) -> Reference:
 # --- MoSh++'s AMASS npz (SMPL-X N, CIRCLE) ---------------------------------------------------------
 
 
-def mosh_amass_npz(folder, name, ref: Reference, frame=np.eye(3), gender="female", v_template=False):
-    """What ``MoSh.load_as_amass_npz(..., stageii_npz_fname)`` writes: the take ``<name>.npz`` and,
-    beside it, ``<gender>_stagei.npz`` (``np.savez`` of a dict, so a dict value is a pickled object
-    array and ``gender`` a str array). ``frame``: world -> the file's frame (CIRCLE: y-up)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    orient, transl = ref.transformed(frame)
-    t = ref.num_frames
-    fullpose = np.concatenate([orient, ref.body_pose.reshape(t, 63), np.zeros((t, 9)),
-                               ref.hand_pose.reshape(t, 90)], axis=1)  # SMPL-X: root, body, jaw, eyes, hands
-    labels = ["C7", "CLAV", "LFHD", "RFHD", "STRN"]
-    data = {
-        "gender": gender, "surface_model_type": "smplx",
-        "mocap_frame_rate": ref.fps, "mocap_time_length": t / ref.fps,
-        "markers_latent": np.random.default_rng(0).normal(size=(len(labels), 3)),
-        "latent_labels": labels,
-        "markers_latent_vids": {label: 100 + i for i, label in enumerate(labels)},
-        "trans": transl, "poses": fullpose,
-    }
-    if v_template:
-        data["v_template"] = np.zeros((10475, 3))
-    else:
-        data["betas"], data["num_betas"] = ref.betas, len(ref.betas)
-    # turn_fullpose_into_parts (moshpp/tools/run_tools.py) for SMPL-X
-    data.update(root_orient=fullpose[:, :3], pose_body=fullpose[:, 3:66], pose_jaw=fullpose[:, 66:69],
-                pose_eye=fullpose[:, 69:75], pose_hand=fullpose[:, 75:])
-    take = folder / f"{name}.npz"
-    np.savez(take, **data)
-    stagei = folder / f"{gender}_stagei.npz"
-    np.savez(stagei, **{k: v for k, v in data.items() if k in ("gender", "surface_model_type", "markers_latent",
-                                                                 "latent_labels", "markers_latent_vids", "betas",
-                                                                 "v_template")})
-    return take, stagei
-
-
 @pytest.mark.parametrize("corpus", ["amass", "circle"])
 @pytest.mark.parametrize("v_template", [False, True])
 def test_moshpp_takes_read_and_stage_i_files_are_skipped(corpus, v_template, tmp_path):
@@ -93,6 +60,7 @@ def test_moshpp_takes_read_and_stage_i_files_are_skipped(corpus, v_template, tmp
         folder, frame = tmp_path / "CIRCLE_movement" / "s1" / "kitchen2_task_3_kitchen2" / "1" / "004_reach", WORLD_TO_Y_UP
     take, stagei = mosh_amass_npz(folder, "walk_stageii" if corpus == "amass" else "004_reach", ref, frame,
                                   v_template=v_template)
+    assert stagei.name == "female_stagei.npz"
     adapter = get_corpus(corpus)
     assert set(adapter.discover(tmp_path)) == {take, stagei}
     with pytest.raises(SkippedSource, match="stage-I"):

@@ -56,6 +56,7 @@ from mob_builder.errors import SkippedSource, SourceError
 from mob_builder.motion import MotionSequence, from_flat_poses
 from mob_builder.rotations import axis_angle_to_matrix
 
+
 @register_corpus
 class Flag3dAdapter(CorpusAdapter):
     name = "flag3d"

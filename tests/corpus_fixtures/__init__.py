@@ -28,7 +28,6 @@ from mob_builder.rotations import (
     matrix_to_axis_angle,
 )
 
-
 #: Forward frame changes, written here from the releases' own statements (not taken from the
 #: adapters, so that a wrong constant in an adapter fails the contract test).
 #: z-up world -> a y-up frame (y is world +z, z is world -y; "Y up, -Z forward" frames face +y).

@@ -1,5 +1,7 @@
-"""AMASS fixture: ``<archive>/<subject>/<take>_poses.npz`` as released (SMPL+H G), plus a SMPL-X
-``_stageii.npz`` and a ``shape.npz``. Keys and dtypes as in the real files in ../shared."""
+"""AMASS fixture: ``<archive>/<subject>/<take>_poses.npz`` as released (SMPL+H G: keys and dtypes as
+in the real files in ../shared, gender as bytes like ``dmpl_female_120fps.npz``) beside a
+``shape.npz``, and a SMPL-X N take ``<take>_stageii.npz`` with the ``<gender>_stagei.npz`` beside it,
+both as MoSh++ writes them (:func:`mosh_amass_npz`)."""
 
 from __future__ import annotations
 
@@ -21,10 +23,47 @@ def _write(path: Path, ref: Reference, width: int, rate_key: str, gender: object
     return path
 
 
+def mosh_amass_npz(folder: Path, name: str, ref: Reference, frame=np.eye(3), v_template: bool = False
+                   ) -> tuple[Path, Path]:
+    """What MoSh++'s ``MoSh.load_as_amass_npz(..., stageii_npz_fname)`` writes (``nghorbani/moshpp``
+    ``mosh_head.py``): the take ``<name>.npz`` and, beside it, ``<gender>_stagei.npz``, each an
+    ``np.savez`` of a dict (so ``markers_latent_vids``, a dict, is a pickled object array and
+    ``gender`` a str array). ``frame``: world -> the file's frame (CIRCLE's is y-up);
+    ``v_template``: a fit to a personal template (no betas stored)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    orient, transl = ref.transformed(frame)
+    t = ref.num_frames
+    fullpose = np.concatenate([orient, ref.body_pose.reshape(t, 63), np.zeros((t, 9)),
+                               ref.hand_pose.reshape(t, 90)], axis=1)  # SMPL-X: root, body, jaw, eyes, hands
+    labels = ["C7", "CLAV", "LFHD", "RFHD", "STRN"]
+    data = {
+        "gender": ref.gender, "surface_model_type": "smplx",
+        "mocap_frame_rate": ref.fps, "mocap_time_length": t / ref.fps,
+        "markers_latent": np.random.default_rng(0).normal(size=(len(labels), 3)),
+        "latent_labels": labels,
+        "markers_latent_vids": {label: 100 + i for i, label in enumerate(labels)},
+        "trans": transl, "poses": fullpose,
+    }
+    if v_template:
+        data["v_template"] = np.zeros((10475, 3))
+    else:
+        data["betas"], data["num_betas"] = ref.betas, len(ref.betas)
+    # turn_fullpose_into_parts (moshpp/tools/run_tools.py) for SMPL-X
+    data.update(root_orient=fullpose[:, :3], pose_body=fullpose[:, 3:66], pose_jaw=fullpose[:, 66:69],
+                pose_eye=fullpose[:, 69:75], pose_hand=fullpose[:, 75:])
+    take = folder / f"{name}.npz"
+    np.savez(take, **data)
+    stagei = folder / f"{ref.gender}_stagei.npz"
+    np.savez(stagei, **{k: v for k, v in data.items() if k in ("gender", "surface_model_type", "markers_latent",
+                                                                 "latent_labels", "markers_latent_vids", "betas",
+                                                                 "v_template")})
+    return take, stagei
+
+
 def write(root: Path, refs: list[list[Reference]]) -> list[Path]:
-    a = _write(root / "CMU" / "01" / "01_01_poses.npz", refs[0][0], 156, "mocap_framerate", refs[0][0].gender)
-    b = _write(root / "BMLrub" / "rub001" / "walk_stageii.npz", refs[1][0], 165, "mocap_frame_rate",
-               refs[1][0].gender.encode())
+    a = _write(root / "CMU" / "01" / "01_01_poses.npz", refs[0][0], 156, "mocap_framerate",
+               refs[0][0].gender.encode())
+    b, _ = mosh_amass_npz(root / "BMLrub" / "rub001", "walk_stageii", refs[1][0])
     np.savez(root / "CMU" / "01" / "shape.npz", betas=refs[0][0].betas, gender=np.array("female"))
     return [a, b]
 
@@ -63,5 +102,5 @@ FIXTURE = CorpusFixture(
     write=write,
     bad=BAD,
     families=("smplh", "smplx"),  # SMPL+H G and SMPL-X N releases
-    skipped=("shape.npz",),
+    skipped=("shape.npz", "male_stagei.npz"),  # SMPL+H G body shape, MoSh++ stage-I: no motion
 )

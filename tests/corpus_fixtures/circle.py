@@ -1,8 +1,9 @@
 """CIRCLE fixture: ``CIRCLE_movement/<subject>/<scene_task>/<n>/<seq>/<seq>.npz`` (AMASS-style
 SMPL-X: ``poses`` [N,165], ``trans`` [N,3], ``betas`` [16], ``gender``, ``mocap_frame_rate``)
 beside ``vr_data.json``, as in ``Stanford-TML/circle_dataset`` (README, renderer, issue #6).
-The reference is written in the release's y-up, -Z forward frame; the second sequence uses the
-156-wide / 10-beta variant that the renderer's slicing also reads.
+The reference is written in the release's y-up, -Z forward frame. The first take is written the
+way MoSh++ writes it (every key of its npz, a ``male_stagei.npz`` beside it: skipped); the second
+uses the 156-wide / 10-beta variant that the renderer's slicing also reads.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from tests.corpus_fixtures import WORLD_TO_Y_UP, CorpusFixture, Reference, walking_reference
+from tests.corpus_fixtures.amass import mosh_amass_npz
 
 FPS = 120.0
 
@@ -31,16 +33,23 @@ def _write(folder: Path, ref: Reference, width: int = 165, rate: object = None, 
     arrays.pop(drop, None)
     path = folder / f"{folder.name}.npz"
     np.savez(path, **arrays)
+    write_vr_data(folder, ref)
+    return path
+
+
+def write_vr_data(folder: Path, ref: Reference) -> None:
     count = int(round(ref.num_frames * 0.97))  # VR samples do not match the npz frames (issue #6)
     vr = {"data": [[0 if i == 0 else 8.333, [0.0, 1.6, 0.0], [0.0, 0.0, 0.0, 1.0]] for i in range(count)],
           "goal": [0.3, 1.0, -0.5], "target_bone": "RightHand", "bvh_trim_indices": [0, ref.num_frames]}
     (folder / "vr_data.json").write_text(json.dumps(vr))
-    return path
 
 
 def write(root: Path, refs: list[list[Reference]]) -> list[Path]:
     movement = root / "CIRCLE_movement"
-    a = _write(movement / "s2" / "bathroom1_lights_1_bathroom1" / "0" / "000_transition", refs[0][0])
+    # the first take as MoSh++ writes it (every key of its npz, the stage-I file beside it)
+    a, _ = mosh_amass_npz(movement / "s2" / "bathroom1_lights_1_bathroom1" / "0" / "000_transition",
+                          "000_transition", refs[0][0], WORLD_TO_Y_UP)
+    write_vr_data(a.parent, refs[0][0])
     b = _write(movement / "s1" / "kitchen2_task_3_kitchen2" / "1" / "004_reach", refs[1][0], width=156)
     return [a, b]
 
@@ -77,4 +86,5 @@ FIXTURE = CorpusFixture(
     references=references,
     write=write,
     bad=BAD,
+    skipped=("male_stagei.npz",),  # MoSh++'s stage-I file beside the first take: no motion
 )

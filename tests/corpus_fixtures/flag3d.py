@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.rotations import axis_angle_to_matrix, matrix_to_axis_angle
-from tests.corpus_fixtures import CorpusFixture, posing_pelvis, Reference, walking_reference
+from tests.corpus_fixtures import CorpusFixture, Reference, posing_pelvis, walking_reference
 
 FPS = 30.0
 

@@ -15,7 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
-from tests.corpus_fixtures import WORLD_TO_Y_UP, Y_UP_TO_OPENCV, CorpusFixture, Reference, walking_reference, write_pickle
+from tests.corpus_fixtures import (
+    WORLD_TO_Y_UP,
+    Y_UP_TO_OPENCV,
+    CorpusFixture,
+    Reference,
+    walking_reference,
+    write_pickle,
+)
 
 FPS = 15.0
 
