@@ -102,6 +102,10 @@ def test_full_build_ingests_every_corpus_and_validates(data_root, tmp_path):
     for name in PAPER:
         assert f"| {name:<10} | built" in table, table
     assert "| total" in table
+    rows = {cells[0]: cells[1:] for cells in ([c.strip() for c in line.strip("|").split("|")]
+                                              for line in table.splitlines() if line.startswith("| "))}
+    # (found, ingested, failed): MoSh++ stage-I files and SMPL+H shape.npz are found but skipped
+    assert rows["amass"][1:4] == ["4", "2", "0"] and rows["circle"][1:4] == ["3", "2", "0"], table
     assert not [p for p in validate_store(str(out)) if p.level == "error"]
     store = MobStore(str(out))
     t = store.table

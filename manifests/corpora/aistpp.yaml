@@ -34,7 +34,8 @@ layout: |
   smpl_scaling (one number, (1,) or (1,1)), smpl_loss (float)
 notes: >-
   Translation in metres = smpl_trans / smpl_scaling (the fork's SMPL.forward scales the zero-beta body
-  and adds smpl_trans). World y-up (third-party: EDGE dataset/dance_dataset.py), turned to z-up. 60 fps
+  and adds smpl_trans). World y-up (third-party: EDGE dataset/dance_dataset.py), turned to z-up exactly about the posing
+  body's pelvis (transl -> R (transl + J0) - J0). 60 fps
   exactly (download page), not stored. SMPL without fingers. No betas or gender are stored: the official
   fits keep betas at zero with SMPL(gender='MALE'), so MOB uses zeros(10) and "male" (deliberately not
   "neutral"). Ignore-list names are compared with the camera field normalised to cAll. The dtype of the

@@ -34,8 +34,8 @@ layout: |
 notes: >-
   Unconfirmed: the frame rate (30 fps, the official viewer's playback rate; nothing in the files) and
   the up axis of the world frame (undocumented; z-up assumed as for GRAB's Vicon world from the same lab).
-  The adapter checks the assumption: a sequence whose pelvis up does not on average point to world +z
-  fails naming the axis it points to; if every ARCTIC file fails that way, change up_axis. Gender from
+  The adapter checks the assumption: a sequence whose body leans more than 30 degrees from +z on the
+  median (the upright check every adapter shares) fails naming the axis it points to; if every ARCTIC file fails that way, change up_axis. Gender from
   meta/misc.json, neutral for a subject it does not list. No betas are stored (shape is the personalised
   vtemplate, issue zc-alexfan/arctic#37): zeros(10). Jaw and eyes dropped. The paper's 1.2k sequences
   vs about 339 released sequences is not reconciled here.

@@ -43,9 +43,12 @@ notes: >-
   behave-30fps-params-v1 (several agree), not from official code; the 30 fps rate is not stored
   (release name and README). Unconfirmed: that the npz shares the pickles' y-down camera frame (the
   maintainer says it comes from "additional data processing"); the adapter flips it like the
-  pickles and fails a sequence that comes out upside down, naming this convention. Gaps in
-  frame_times / keyframe times: gaps up to 0.2 s are interpolated, at a longer gap the longest run
-  is kept, under half the frames usable fails the sequence. Per-frame sequences keep the keyframe
+  pickles and fails a sequence whose body leans more than 30 degrees from +z on the median (the
+  upright check every adapter shares), naming this convention. Gaps in frame_times / keyframe
+  times: gaps up to 0.2 s are interpolated, a longer gap splits the sequence into runs (every run of
+  at least 0.3 s is a sequence of its own, id ...#0@<first slot>, same split), under half the
+  frames usable fails the sequence. Per-frame sequences keep the keyframe
   rate (median step of the t<seconds> folders, about 1 fps). The floor is slightly tilted in the
   camera frame (issue #37); not corrected. Hands are stored but near the mean hand (broken glove,
-  issues #33/#35). The flip's pelvis-pivot shift is a constant absorbed by the per-sequence floor.
+  issues #33/#35). The flip is exact about the posing body's pelvis (transl -> R (transl + J0) - J0): a stored
+  motion lies in the k1 camera's frame turned z-up.

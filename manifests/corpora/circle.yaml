@@ -29,6 +29,11 @@ layout: |
     <name>.bvh, vr_data.json   (not read)
   e.g. CIRCLE_movement/s2/bathroom1_lights_1_bathroom1/0/000_transition/000_transition.npz
 notes: >-
+  The npz come from MoSh++'s writer (load_as_amass_npz): only poses, trans, betas, mocap_frame_rate
+  and gender are read (markers_latent_vids, a pickled dict, and the rest are never decompressed);
+  betas are absent (none stored) for a fit to a personal v_template; a <gender>_stagei.npz beside a
+  take (no motion) is skipped, not failed. Turning y-up into z-up is exact about the posing body's
+  pelvis (transl -> R (transl + J0) - J0).
   Per the README all sequences are stored "Y up, -Z forward" (metres, the VR scene frame); the
   adapter turns y-up into z-up. The pose width is unconfirmed: 165 (SMPL-X) is expected and 156 is
   accepted; like the official renderer the adapter takes [:, :66] as root and body and [:, -90:]

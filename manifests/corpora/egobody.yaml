@@ -37,11 +37,12 @@ notes: >-
   Unconfirmed: the up axis of the scene-mesh frame that kinect12_to_world maps into. The best
   evidence (a third-party ProtoMotions converter that finds the scanned floor from faces with
   n_y > 0.9) says y-up, so the adapter applies kinect12_to_world and then y-up -> z-up; it fails a
-  sequence whose body is not mostly upright afterwards (median up component along z below 0.3), with
-  a message naming this assumption. Hands are 12 PCA coefficients (flat_hand_mean=False); decoding
+  sequence whose body leans more than 30 degrees from +z on the median afterwards (the upright
+  check every adapter shares), with a message naming this assumption. Hands are 12 PCA coefficients (flat_hand_mean=False); decoding
   them needs the licensed SMPL-X model, so the relaxed (mean) hand is posed. Gender follows the
   official renderer (interactee from body_idx_fpv, camera wearer from body_idx_{1-idx}); the exact
   csv strings ("0 male") are third-party. Per-frame widths and the (1, n) batch shape are third-party.
-  Missing or non-finite frames: gaps up to 0.2 s are interpolated, at a longer gap the longest run is
-  kept, under half of start_frame..end_frame usable fails the person's folder. Betas are fitted per
-  frame and averaged. The camera-to-world pelvis-pivot shift is a constant absorbed by the floor.
+  Missing or non-finite frames: gaps up to 0.2 s are interpolated, a longer gap splits the folder into runs
+  (each run of at least 0.3 s a sequence, id ...#0@<first slot>, same capture and split), under half of start_frame..end_frame usable fails the person's folder. Betas are fitted per
+  frame and averaged. Both frame changes are exact about the posing body's pelvis (transl -> R (transl + J0) -
+  J0 + t): a stored motion lies in the scene mesh's frame (turned z-up), where the scan overlays it.

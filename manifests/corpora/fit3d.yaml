@@ -35,6 +35,7 @@ notes: >-
   toolbox's get_world_smplx_params); hands are full 15-joint rotations, flat hand mean. The world
   up axis is not stated anywhere read: taken as z-up like CHI3D (same lab, capture and format;
   BUDDI's CHI3D loader maps +z to the camera's -y), unconfirmed; meta.body_up records the mean
-  pelvis up direction of each sequence to check it. Metres are implied, not stated. The frame
+  pelvis up direction of each sequence, and a sequence whose body leans more than 30 degrees from
+  +z on the median (the upright check every adapter shares) fails, naming where its up axis points. Metres are implied, not stated. The frame
   rate is not stored: 50 fps (a third-party loader's default), unconfirmed. Per-frame betas are
   averaged; jaw, eyes and expression are dropped.

@@ -29,11 +29,13 @@ notes: >-
   Keys and shapes are from the issue AndyTang15/FLAG3D#1 and the mmhuman3d converter (the only
   public loader, unfinished); the official directory tree is not documented. The Rh/Th convention
   is inferred from the key names only: EasyMocap's body model (verts = R(Rh) lbs(poses) + Th, the
-  root slot turning about the rest pelvis) is converted exactly to standard SMPL with the SMPL
-  zero-betas rest pelvis (global = R(Rh) R(poses[:3]); transl = Th + R(Rh) j0 - j0); verify on
+  root slot turning about the rest pelvis) is converted exactly to standard SMPL about the posing
+  body's own pelvis at the file's betas, J0(betas) (global = R(Rh) R(poses[:3]); transl = Th +
+  R(Rh) J0 - J0; exact when posed with SMPL from --model-dir); verify on
   real data (poses[:, :3] should be about zero; meta.root_slot_max_angle records it). The world
   frame is taken as z-up metres (mmhuman3d treats Rh/Th as the mocap world; FLAG3D's 3D keypoints
-  are z-up): unconfirmed. The frame rate is not stored: 30 fps from mmhuman3d's converter
+  are z-up): unconfirmed, so a sequence whose body leans more than 30 degrees from +z on the median
+  (the upright check every adapter shares) fails, naming where its up axis points. The frame rate is not stored: 30 fps from mmhuman3d's converter
   (unconfirmed; issue #1 asks and is unanswered). No gender is stored: neutral SMPL, no hands.
   joblib is not a MOB dependency: the adapter reads joblib's format (plain, zlib, gzip, bz2, xz,
   lzma; not lz4 or the pre-0.10 formats) and plain pickles with the standard library, and

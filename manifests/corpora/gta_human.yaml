@@ -49,6 +49,8 @@ notes: >-
   the official visualizers' videos (unconfirmed). Fits are posed with the neutral model as the
   official visualizers do (is_male is kept in meta); per-frame betas are averaged. v2 hands are
   24 PCA coefficients (flat_hand_mean=True in the official loader) that need the licensed SMPL-X
-  basis: they are posed as the relaxed mean hand, not decoded. The v2 persons of one sequence
+  basis: they are not decoded, and are posed as the zero coefficients' hand of that loader, a flat
+  hand (not SMPL-X's relaxed mean). The OpenCV -> y-up -> z-up turn is exact about the posing
+  body's pelvis (transl -> R (transl + J0) - J0). The v2 persons of one sequence
   share meta.capture (the sequence name). The paper's 40k sequences presumably combine v1
   (20,005) and v2 (~35k valid persons); which subset it used is not stated.

@@ -37,9 +37,10 @@ notes: >-
   viewer). Hands are 12 PCA coefficients (flat_hand_mean=False); decoding them needs the licensed
   SMPL-X model, so the relaxed (mean) hand is posed. 30 fps is not stored (Kinect rate, HuMoR's
   QUAL_FPS); frames are placed by their frame_%05d number. Missing 000.pkl files, absent frame
-  numbers and NaN/inf fits are gaps: up to 0.2 s are interpolated, at a longer gap the longest run is
-  kept, under half the recording's frames usable fails the recording naming its folder. The key list
+  numbers and NaN/inf fits are gaps: up to 0.2 s are interpolated, a longer gap splits the recording into runs
+  (each run of at least 0.3 s a sequence of its own, id ...#0@<first slot>, same split), under half the recording's frames usable fails the recording naming its folder. The key list
   and shapes are third-party (HuMoR, an HSI preprocessing repo) and agree with the official save code;
   the 'beta' key variant is HuMoR's note. Betas are fitted per frame and averaged. The scan floor is
-  not at z = 0 (the per-sequence floor handles it); the camera-to-world pelvis-pivot shift is a
-  constant absorbed by it. HuMoR's trimming of 90 static frames per end is not applied.
+  not at z = 0 (the per-sequence floor handles it); cam2world is applied exactly about the posing body's pelvis
+  (transl -> R (transl + J0) - J0 + t), so a stored motion lies in its scan's frame and the released
+  scan can be overlaid; a cam2world whose rotation is not a rotation (det +1, orthonormal) fails. HuMoR's trimming of 90 static frames per end is not applied.

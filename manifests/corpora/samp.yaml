@@ -16,6 +16,8 @@ expected_sequences: 300
 exclusions:
   - "fbx/ and MotionNet/GoalNet data: not SMPL-X parameters; not read"
 format_source:
+  - repository: nghorbani/moshpp
+    file: src/moshpp/mosh_head.py
   - repository: mohamedhassanmus/SAMP
     file: README.md
   - repository: mohamedhassanmus/SAMP
@@ -27,7 +29,7 @@ layout: |
       any *_stageII.pkl below the corpus folder is read)
   pickle (latin1) dict: pose_est_fullposes [T,165] SMPL-X axis-angle (root, body, jaw, eyes, 2x15 fingers),
   pose_est_trans [T,3] m (z up), shape_est_betas [B>=16], mocap_framerate (120),
-  optional ps {gender, fitting_model}, MoSh extras (ignored)
+  optional ps {gender, fitting_model, num_betas}, optional vtemplate_fname, MoSh extras (ignored)
 notes: >-
   No official loader for these pickles exists: the SAMP repository's README says "Coming Soon" and the
   Unity README only points to the downloads. The keys, widths, z-up frame and rate follow third-party
@@ -35,6 +37,8 @@ notes: >-
   convert_amass_to_proto, which loads them with latin1, treats them like AMASS and keeps
   pose_est_fullposes[:, :66] and [:, 75:], i.e. the standard SMPL-X order). Unconfirmed: gender (ps.gender or a
   top-level gender is used when present; otherwise the sequence is neutral, where third-party code
-  hard-codes male), the length of shape_est_betas (all are kept), flat hand mean (assumed, as in the
+  hard-codes male), the length of shape_est_betas (read as MoSh++'s own legacy reader, load_as_amass_npz_legacy,
+  takes it: shape_est_betas[:ps.num_betas], 16 when ps does not say, none when a personal template
+  vtemplate_fname was fitted), flat hand mean (assumed, as in the
   loaders' use_pca=False, flat_hand_mean=True), dtypes, and the pkl/ folder name. Jaw and eyes are
   dropped. Static approach segments are kept (no cropping).
