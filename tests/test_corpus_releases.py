@@ -132,6 +132,17 @@ def test_behave_rejects_a_body_leaning_more_than_the_shared_threshold(degrees, u
             adapter.read(path, tmp_path)
 
 
+def test_a_take_mostly_on_the_floor_passes_when_it_stands_up_somewhere(tmp_path):
+    """Push-ups: lying (80 degrees) for 80 % of the take, standing for the rest, in a z-up world."""
+    ref = walking_reference(np.random.default_rng(7), 30.0, 20, "male", 10)
+    degrees = np.where(np.arange(ref.num_frames) < 0.2 * ref.num_frames, 0.0, 80.0)
+    tilt = axis_angle_to_matrix(np.stack([np.radians(degrees), 0 * degrees, 0 * degrees], axis=-1))
+    ref = dataclasses.replace(ref, global_orient=matrix_to_axis_angle(tilt @ ref.orient_matrices()))
+    path = fit3d_fixture._write(tmp_path / "x", "s03", "pushup", fit3d_fixture.encode(ref), ref.num_frames)
+    (seq,) = get_corpus("fit3d").read(path, tmp_path / "x")
+    rot_close(seq.poses[:, 0], ref.global_orient)
+
+
 # --- frame changes exact about J0(betas) of the posing body ---------------------------------------
 
 

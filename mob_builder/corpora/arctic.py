@@ -22,7 +22,7 @@ Unconfirmed, and how it is handled:
 * up axis of the world frame: not documented. The capture is Vicon mocap like GRAB's (same
   lab), whose world is z-up, so z-up is assumed and nothing is rotated. The adapter checks it:
   a sequence whose body (its +y) leans more than :data:`~mob_builder.corpora.common.MAX_TILT_DEGREES`
-  from world +z on the median fails with a SourceError naming the axis it does point to.
+  from world +z even in its most upright frames fails with a SourceError naming the axis it does point to.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ then y-up -> z-up. The floor is slightly tilted in that frame (issue #37); not c
 **Unconfirmed:** that the 30 fps npz uses the same camera frame as the pickles (the maintainer
 says it comes from "additional data processing"); third-party loaders flip it the same way. As a
 guard a sequence whose body is not upright after the flip (leaning more than
-:data:`~.common.MAX_TILT_DEGREES` on the median, the threshold every adapter shares) fails with a
+:data:`~.common.MAX_TILT_DEGREES` even in its most upright frames, the threshold every adapter shares) fails with a
 message naming this convention. The flip turns the body about the posing body's rest pelvis
 (exact, ``R (trans + J0) - J0``): a stored motion lies in the k1 camera's frame, turned z-up.
 
@@ -123,7 +123,7 @@ class BehaveAdapter(CorpusAdapter):
             )
             pelvis = self.rest_pelvis(seq)  # k1 camera (OpenCV) -> y-up -> z-up, about the posing body's pelvis
             seq = y_up_to_z_up(seq.rotate_world(OPENCV_TO_Y_UP, pelvis=pelvis), pelvis)
-            seq.meta["median_up_z"] = check_upright(seq, path, self.name, "inferred: the k1 colour camera, OpenCV "
+            seq.meta["upright_z"] = check_upright(seq, path, self.name, "inferred: the k1 colour camera, OpenCV "
                                                                           "y down, flipped to y-up")
             out.append(seq)
         return out

@@ -125,6 +125,6 @@ class Chi3dAdapter(CorpusAdapter):
                       "persons_in_file": persons, "layout": layout, "fps": "50 (unconfirmed)",
                       "up_axis": "z (inferred; checked upright)"},
             )
-            seq.meta["median_up_z"] = check_upright(seq, path, self.name, "inferred z")
+            seq.meta["upright_z"] = check_upright(seq, path, self.name, "inferred z")
             out.append(seq)
         return out

@@ -138,21 +138,31 @@ def median_up_z(seq: MotionSequence) -> float:
 
 
 #: The one upright threshold of every adapter whose release does not state its up axis (or whose
-#: frame conversion is inferred): over the frames of a sequence, the median tilt of the body's up
-#: axis (SMPL +y) from world +z must be at most this many degrees. People stand, walk, sit or
-#: reach in these corpora; a wrong up-axis guess tilts them by 90 or 180 degrees.
+#: frame conversion is inferred): in the most upright frames of a sequence (the
+#: :data:`UPRIGHT_QUANTILE` quantile of the up axis' z component), the body's up axis (SMPL +y)
+#: leans at most this many degrees from world +z. A wrong up-axis guess tilts every frame by 90
+#: or 180 degrees; a take that is mostly on the floor (push-ups, sit-ups) still stands or kneels
+#: upright for a tenth of its frames, so the check does not drop it.
 MAX_TILT_DEGREES = 30.0
+#: Which frames count as "most upright" for :data:`MAX_TILT_DEGREES`: the top tenth.
+UPRIGHT_QUANTILE = 0.9
+
+
+def upright_z(seq: MotionSequence, quantile: float = UPRIGHT_QUANTILE) -> float:
+    """The ``quantile`` over frames of the z component of the body's up axis (1 = upright in z-up)."""
+    return float(np.quantile(body_up(seq)[:, 2], quantile))
 
 
 def check_upright(seq: MotionSequence, path: Path | str, corpus: str, assumption: str,
                   max_tilt: float = MAX_TILT_DEGREES) -> float:
-    """SourceError unless the body is upright in the z-up world on the whole: the median over frames
-    of its up axis' z component is at least ``cos(max_tilt)``. Returns that median.
+    """SourceError unless the body stands upright in the z-up world in its most upright frames: the
+    :data:`UPRIGHT_QUANTILE` quantile over frames of its up axis' z component is at least
+    ``cos(max_tilt)``. Returns that value.
 
     For corpora whose up axis is not documented (or whose conversion is inferred): a wrong guess
     fails loudly, naming where the body's up axis points instead and the assumption made.
     """
-    upright = median_up_z(seq)
+    upright = upright_z(seq)
     if upright >= np.cos(np.radians(max_tilt)) - 1e-9:
         return upright
     up = body_up(seq).mean(axis=0)
@@ -160,7 +170,8 @@ def check_upright(seq: MotionSequence, path: Path | str, corpus: str, assumption
     axis = int(np.argmax(np.abs(up)))
     sign = "+" if up[axis] >= 0 else "-"
     tilt = float(np.degrees(np.arccos(np.clip(upright, -1.0, 1.0))))
-    raise SourceError(path, f"body is not upright in the assumed z-up world (median tilt {tilt:.0f} degrees from +z, "
+    raise SourceError(path, f"body is not upright in the assumed z-up world (in its most upright frames it leans {tilt:.0f} "
+                            f"degrees from +z, "
                             f"at most {max_tilt:g} allowed): its mean up direction is "
                             f"{np.round(up / norm, 2).tolist()}, closest to world {sign}{'xyz'[axis]} "
                             f"({corpus} up axis {assumption})")

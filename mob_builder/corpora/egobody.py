@@ -163,7 +163,7 @@ class EgobodyAdapter(CorpusAdapter):
             )
             pelvis = self.rest_pelvis(seq)
             seq = y_up_to_z_up(camera_to_world(seq, kinect_to_world, pelvis), pelvis)
-            seq.meta["median_up_z"] = check_upright(
+            seq.meta["upright_z"] = check_upright(
                 seq, folder, self.name, f"inferred y for the scene frame of {calib_path.name} (kinect12_to_world, "
                                         "then y-up -> z-up)")
             out.append(seq)

@@ -107,5 +107,5 @@ class Fit3dAdapter(CorpusAdapter):
             meta={"source_fps": fps, "fps_assumed": True, "betas_spread": spread,
                   "body_up": [round(float(v), 4) for v in body_up]},
         )
-        seq.meta["median_up_z"] = check_upright(seq, path, self.name, "assumed z like CHI3D's (unconfirmed)")
+        seq.meta["upright_z"] = check_upright(seq, path, self.name, "assumed z like CHI3D's (unconfirmed)")
         return [seq]

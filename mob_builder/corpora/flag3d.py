@@ -93,5 +93,5 @@ class Flag3dAdapter(CorpusAdapter):
                   "root_slot_max_angle": float(np.linalg.norm(poses[:, :3], axis=1).max())},
         )
         seq = self.change_frame(body, axis_angle_to_matrix(rh), th)
-        seq.meta["median_up_z"] = check_upright(seq, path, self.name, "assumed z (mocap world, unconfirmed)")
+        seq.meta["upright_z"] = check_upright(seq, path, self.name, "assumed z (mocap world, unconfirmed)")
         return [seq]
