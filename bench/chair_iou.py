@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from mob_builder.grid import VoxelGrid
-from mob_builder.scene_mesh import clean_scene_mesh, load_mesh, voxelize_mesh
+from mob_builder.scene.mesh import clean_mesh, load_mesh
+from mob_builder.scene.voxels import voxelize_mesh
 
 REPO = Path(__file__).resolve().parents[1]  # ../shared lies beside it
 
@@ -31,12 +32,12 @@ def binvox_grid(path: Path) -> tuple[VoxelGrid, np.ndarray]:
     return VoxelGrid(tuple(translate), scale / dims[0], tuple(dims)), volume
 
 
-def chair_iou(folder: Path, surface_fraction: float = 0.1) -> dict:
+def chair_iou(folder: Path) -> dict:
     grid, reference = binvox_grid(folder / "chair_model.binvox")
-    mesh = clean_scene_mesh(load_mesh(folder / "chair_model.obj"))
+    mesh = clean_mesh(load_mesh(folder / "chair_model.obj"))
     out = {"grid_unit": grid.unit, "reference_voxels": int(reference.sum())}
     for name, fill in (("surface", False), ("iou", True)):
-        ours = voxelize_mesh(mesh, grid, fill=fill, surface_fraction=surface_fraction)
+        ours = voxelize_mesh(mesh, grid, fill=fill)
         out[name] = float((ours & reference).sum() / (ours | reference).sum())
     return out
 

@@ -98,79 +98,10 @@ class MotionVoxelizer:
     # -- rule (2): voxel centres inside the mesh of a frame --------------------------------
     def _fill_inside(self, coords: torch.Tensor) -> None:
         nx, ny, nz = self.grid.shape
-        num_vertices = coords.shape[2]
-        # centre coordinates: column (i, j) and layer k sit at integer positions
-        cx, cy, cz = coords[0] - 0.5, coords[1] - 0.5, coords[2] - 0.5  # each [t, V]
-        # cull with integer floors per vertex: a triangle's xy box holds a column centre i
-        # exactly when its corners' floors differ (up to measure-zero ties, which the strict
-        # edge test below rejects anyway)
-        floor_x = torch.floor(cx).to(torch.int32)
-        floor_y = torch.floor(cy).to(torch.int32)
-        corner = [self._faces[:, k] for k in range(3)]
-        fx = [floor_x.index_select(1, c) for c in corner]  # 3 x [t, F]
-        fy = [floor_y.index_select(1, c) for c in corner]
-        lo_x = torch.minimum(torch.minimum(fx[0], fx[1]), fx[2])
-        hi_x = torch.maximum(torch.maximum(fx[0], fx[1]), fx[2])
-        lo_y = torch.minimum(torch.minimum(fy[0], fy[1]), fy[2])
-        hi_y = torch.maximum(torch.maximum(fy[0], fy[1]), fy[2])
-        covers = (hi_x > lo_x) & (hi_y > lo_y)  # [t, F]
-        frame_id, face_id = covers.nonzero(as_tuple=True)
-        if frame_id.numel() == 0:
+        crossings = column_crossings(coords, self._faces, self.grid.shape)
+        if crossings is None:
             return
-        lo_i = (lo_x[frame_id, face_id] + 1).clamp_(min=0).to(torch.int64)
-        hi_i = hi_x[frame_id, face_id].clamp_(max=nx - 1).to(torch.int64)
-        lo_j = (lo_y[frame_id, face_id] + 1).clamp_(min=0).to(torch.int64)
-        hi_j = hi_y[frame_id, face_id].clamp_(max=ny - 1).to(torch.int64)
-        span_i = (hi_i - lo_i + 1).clamp_(min=0)
-        span_j = (hi_j - lo_j + 1).clamp_(min=0)
-        # one candidate per (triangle, covered column); almost always exactly one
-        count = span_i * span_j
-        owner = torch.repeat_interleave(torch.arange(count.numel()), count)
-        local = torch.arange(owner.numel()) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
-        col_i = lo_i[owner] + local % span_i[owner]
-        col_j = lo_j[owner] + torch.div(local, span_i[owner], rounding_mode="floor")
-        frame_id = frame_id[owner]
-        corners = self._faces[face_id[owner]]  # [C, 3]
-        flat = [frame_id * num_vertices + corners[:, k] for k in range(3)]
-        ax, bx, qx = (cx.reshape(-1)[f] for f in flat)
-        ay, by, qy = (cy.reshape(-1)[f] for f in flat)
-        px = col_i.to(torch.float32)
-        py = col_j.to(torch.float32)
-        # 2D edge functions: w_a is twice the signed area of (p, b, c), i.e. the side of p
-        # relative to edge b->c; likewise w_b for c->a and w_c for a->b
-        w_a = (bx - px) * (qy - py) - (qx - px) * (by - py)
-        w_b = (qx - px) * (ay - py) - (ax - px) * (qy - py)
-        w_c = (ax - px) * (by - py) - (bx - px) * (ay - py)
-        area = (bx - ax) * (qy - ay) - (qx - ax) * (by - ay)  # > 0: counter-clockwise seen from +z
-        orient = torch.sign(area)
-        # A centre exactly on an edge (grid-aligned meshes: boxes, floors) must be counted by
-        # exactly one of the two triangles sharing it, or the column's crossings no longer
-        # pair up. Top-left rule on the triangle made counter-clockwise: an edge owns its
-        # points if it runs downward, or horizontally toward -x.
-        def owns(dx: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
-            dx, dy = dx * orient, dy * orient
-            return (dy < 0) | ((dy == 0) & (dx < 0))
-
-        def covered(w: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
-            w = w * orient
-            return (w > 0) | ((w == 0) & owns(dx, dy))
-
-        inside = (area != 0) & covered(w_a, qx - bx, qy - by) & covered(w_b, ax - qx, ay - qy) \
-            & covered(w_c, bx - ax, by - ay)
-        if not bool(inside.any()):
-            return
-        keep = inside.nonzero(as_tuple=True)[0]
-        w_a, w_b, w_c, area = w_a[keep], w_b[keep], w_c[keep], area[keep]
-        az, bz, qz = (cz.reshape(-1)[f[keep]] for f in flat)
-        height = (w_a * az + w_b * bz + w_c * qz) / area  # barycentric interpolation of z
-        step = torch.where(area > 0, -1, 1).to(torch.int32)  # up-facing: leaving a part
-        layer = torch.ceil(height).clamp_(0, nz).to(torch.int64)  # first centre above crossing
-        column = col_i[keep] * ny + col_j[keep]
-        segment = frame_id[keep] * (nx * ny) + column
-        # order crossings by (frame, column), then height within each
-        by_height = torch.argsort(height, stable=True)
-        order = by_height[torch.argsort(segment[by_height], stable=True)]
-        segment, column, step, layer = segment[order], column[order], step[order], layer[order]
+        segment, column, step, layer = crossings
         winding = torch.cumsum(step, 0)  # running count, still summed across segments
         first = torch.ones_like(segment, dtype=torch.bool)
         first[1:] = segment[1:] != segment[:-1]
@@ -191,6 +122,95 @@ class MotionVoxelizer:
         ones = torch.ones_like(begin, dtype=torch.int32)
         self._inside_diff.index_add_(0, base + begin, ones)
         self._inside_diff.index_add_(0, base + end, -ones)
+
+
+
+def column_crossings(coords: torch.Tensor, faces: torch.Tensor, shape: tuple[int, int, int]):
+    """Where the z columns of voxel centres cross the triangles of ``t`` frames of one mesh.
+
+    coords ``[3, t, V]`` float32 grid coordinates (voxel ``i`` spans ``[i, i + 1)``), faces
+    ``[F, 3]`` int64, shape ``(X, Y, Z)``. Returns None when nothing crosses, else
+    ``(segment, column, step, layer)`` tensors (step int32, the others int64) sorted by segment
+    then height:
+    ``segment = frame * X * Y + column``, ``column = i * Y + j``, ``step`` +1 where a ray going
+    up enters a part (face pointing down) and -1 where it leaves, ``layer`` the first voxel
+    centre above the crossing (clamped to ``0..Z``).
+    """
+    nx, ny, nz = shape
+    num_vertices = coords.shape[2]
+    # centre coordinates: column (i, j) and layer k sit at integer positions
+    cx, cy, cz = coords[0] - 0.5, coords[1] - 0.5, coords[2] - 0.5  # each [t, V]
+    # cull with integer floors per vertex: a triangle's xy box holds a column centre i
+    # exactly when its corners' floors differ (up to measure-zero ties, which the strict
+    # edge test below rejects anyway)
+    floor_x = torch.floor(cx).to(torch.int32)
+    floor_y = torch.floor(cy).to(torch.int32)
+    corner = [faces[:, k] for k in range(3)]
+    fx = [floor_x.index_select(1, c) for c in corner]  # 3 x [t, F]
+    fy = [floor_y.index_select(1, c) for c in corner]
+    lo_x = torch.minimum(torch.minimum(fx[0], fx[1]), fx[2])
+    hi_x = torch.maximum(torch.maximum(fx[0], fx[1]), fx[2])
+    lo_y = torch.minimum(torch.minimum(fy[0], fy[1]), fy[2])
+    hi_y = torch.maximum(torch.maximum(fy[0], fy[1]), fy[2])
+    covers = (hi_x > lo_x) & (hi_y > lo_y)  # [t, F]
+    frame_id, face_id = covers.nonzero(as_tuple=True)
+    if frame_id.numel() == 0:
+        return None
+    lo_i = (lo_x[frame_id, face_id] + 1).clamp_(min=0).to(torch.int64)
+    hi_i = hi_x[frame_id, face_id].clamp_(max=nx - 1).to(torch.int64)
+    lo_j = (lo_y[frame_id, face_id] + 1).clamp_(min=0).to(torch.int64)
+    hi_j = hi_y[frame_id, face_id].clamp_(max=ny - 1).to(torch.int64)
+    span_i = (hi_i - lo_i + 1).clamp_(min=0)
+    span_j = (hi_j - lo_j + 1).clamp_(min=0)
+    # one candidate per (triangle, covered column); almost always exactly one
+    count = span_i * span_j
+    owner = torch.repeat_interleave(torch.arange(count.numel()), count)
+    local = torch.arange(owner.numel()) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
+    col_i = lo_i[owner] + local % span_i[owner]
+    col_j = lo_j[owner] + torch.div(local, span_i[owner], rounding_mode="floor")
+    frame_id = frame_id[owner]
+    corners = faces[face_id[owner]]  # [C, 3]
+    flat = [frame_id * num_vertices + corners[:, k] for k in range(3)]
+    ax, bx, qx = (cx.reshape(-1)[f] for f in flat)
+    ay, by, qy = (cy.reshape(-1)[f] for f in flat)
+    px = col_i.to(torch.float32)
+    py = col_j.to(torch.float32)
+    # 2D edge functions: w_a is twice the signed area of (p, b, c), i.e. the side of p
+    # relative to edge b->c; likewise w_b for c->a and w_c for a->b
+    w_a = (bx - px) * (qy - py) - (qx - px) * (by - py)
+    w_b = (qx - px) * (ay - py) - (ax - px) * (qy - py)
+    w_c = (ax - px) * (by - py) - (bx - px) * (ay - py)
+    area = (bx - ax) * (qy - ay) - (qx - ax) * (by - ay)  # > 0: counter-clockwise seen from +z
+    orient = torch.sign(area)
+    # A centre exactly on an edge (grid-aligned meshes: boxes, floors) must be counted by
+    # exactly one of the two triangles sharing it, or the column's crossings no longer
+    # pair up. Top-left rule on the triangle made counter-clockwise: an edge owns its
+    # points if it runs downward, or horizontally toward -x.
+    def owns(dx: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
+        dx, dy = dx * orient, dy * orient
+        return (dy < 0) | ((dy == 0) & (dx < 0))
+
+    def covered(w: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor) -> torch.Tensor:
+        w = w * orient
+        return (w > 0) | ((w == 0) & owns(dx, dy))
+
+    inside = (area != 0) & covered(w_a, qx - bx, qy - by) & covered(w_b, ax - qx, ay - qy) \
+        & covered(w_c, bx - ax, by - ay)
+    if not bool(inside.any()):
+        return None
+    keep = inside.nonzero(as_tuple=True)[0]
+    w_a, w_b, w_c, area = w_a[keep], w_b[keep], w_c[keep], area[keep]
+    az, bz, qz = (cz.reshape(-1)[f[keep]] for f in flat)
+    height = (w_a * az + w_b * bz + w_c * qz) / area  # barycentric interpolation of z
+    step = torch.where(area > 0, -1, 1).to(torch.int32)  # up-facing: leaving a part
+    layer = torch.ceil(height).clamp_(0, nz).to(torch.int64)  # first centre above crossing
+    column = col_i[keep] * ny + col_j[keep]
+    segment = frame_id[keep] * (nx * ny) + column
+    # order crossings by (frame, column), then height within each
+    by_height = torch.argsort(height, stable=True)
+    order = by_height[torch.argsort(segment[by_height], stable=True)]
+    segment, column, step, layer = segment[order], column[order], step[order], layer[order]
+    return segment, column, step, layer
 
 
 def voxelize_frames(frames: Iterable[np.ndarray], faces: np.ndarray, grid: VoxelGrid,
