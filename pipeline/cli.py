@@ -333,6 +333,86 @@ def schema() -> None:
     typer.echo(f"### Features (layout v{FEATURE_LAYOUT_VERSION})\n\n{feature_table()}")
 
 
+scene_app = typer.Typer(
+    help="Scenes for the controller: meshes, rooms, scans, YAML scenes with moving parts and presets "
+         "(revolving-door, sliding-obstacle) as occupancy volumes (world z up, metres, True = solid).",
+    no_args_is_help=True,
+)
+app.add_typer(scene_app, name="scene")
+
+SCENE_SOURCE_HELP = ("A mesh (obj, glb/gltf, ply, stl, off), a point cloud (ply, npz with 'points'), a YAML scene, "
+                     "a saved scene (.npz) or a preset name (revolving-door, sliding-obstacle).")
+
+
+class UpAxis(str, Enum):
+    z = "z"
+    y = "y"
+
+
+class LengthUnits(str, Enum):
+    m = "m"
+    cm = "cm"
+    mm = "mm"
+
+
+def _scene_source(source: str, unit: float, up: UpAxis, units: LengthUnits, floor: str | None, max_voxels: int):
+    from mob_builder.scene import load_scene_source
+
+    return load_scene_source(source, unit=unit, up=up.value, units=units.value, floor=floor, max_voxels=max_voxels)
+
+
+@scene_app.command("voxelize")
+def scene_voxelize(
+    source: Annotated[str, typer.Argument(help=SCENE_SOURCE_HELP)],
+    out: Annotated[Path, typer.Option(help="Scene file to write (.npz; loads without the source files).")],
+    unit: Annotated[float, typer.Option(help="Voxel edge in metres (a YAML scene's own unit is overridden).")] = 0.04,
+    up: Annotated[UpAxis, typer.Option(help="Up axis of the source file.")] = UpAxis.z,
+    units: Annotated[LengthUnits, typer.Option(help="Length unit of the source file.")] = LengthUnits.m,
+    floor: Annotated[str | None, typer.Option(help="'auto' (detect the floor surface), 'none', or a height z in "
+                                                   "metres: everything below it is solid. Default: none for "
+                                                   "meshes, auto for scans, the YAML file's own.")] = None,
+    max_voxels: Annotated[int, typer.Option(help="Refuse a scene volume over this many voxels.")] = 512 * 1024 * 1024,
+) -> None:
+    """Voxelize a scene source and save it (static scenes as one volume, dynamic ones with their moving parts)."""
+    import time
+
+    from mob_builder.scene import SceneError
+
+    start = time.perf_counter()
+    try:
+        scene = _scene_source(source, unit, up, units, floor, max_voxels)
+        path = scene.save(out)
+    except (SceneError, MobError) as exc:
+        raise _fail(exc) from None
+    volume, grid = scene.grid_at(0.0)
+    moving = f", {len(scene.parts)} moving parts" if scene.dynamic else ""
+    typer.echo(f"wrote {path}: {' x '.join(map(str, grid.shape))} voxels at {grid.unit:g} m, origin "
+               f"{[round(v, 4) for v in grid.origin]}, {int(volume.sum()):,} solid{moving} "
+               f"({time.perf_counter() - start:.1f} s)")
+
+
+@scene_app.command("render")
+def scene_render(
+    source: Annotated[str, typer.Argument(help=SCENE_SOURCE_HELP)],
+    out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("scene.png"),
+    t: Annotated[float, typer.Option("--t", help="Time in seconds (where the moving parts are).")] = 0.0,
+    unit: Annotated[float, typer.Option(help="Voxel edge in metres when the source is not a saved scene.")] = 0.04,
+    up: Annotated[UpAxis, typer.Option(help="Up axis of the source file.")] = UpAxis.z,
+    units: Annotated[LengthUnits, typer.Option(help="Length unit of the source file.")] = LengthUnits.m,
+    floor: Annotated[str | None, typer.Option(help="'auto', 'none' or a height in metres (see voxelize).")] = None,
+    max_voxels: Annotated[int, typer.Option(help="Refuse a scene volume over this many voxels.")] = 512 * 1024 * 1024,
+) -> None:
+    """Draw a scene from above (height of solid) and from the side, moving parts at time --t."""
+    from mob_builder.scene import SceneError
+    from mob_builder.scene.render import render_scene
+
+    try:
+        path = render_scene(_scene_source(source, unit, up, units, floor, max_voxels), out, t=t)
+    except (SceneError, MobError) as exc:
+        raise _fail(exc) from None
+    typer.echo(f"wrote {path}")
+
+
 @app.command("demo-corpus")
 def demo_corpus(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the demo corpus into (AMASS layout).")],

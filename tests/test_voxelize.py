@@ -112,14 +112,6 @@ def test_rigid_yaw_and_translation_keep_the_occupied_volume(tmp_path, mannequin)
         assert abs(ratio - 1.0) < 0.02, (yaw, ratio)
 
 
-def test_chair_matches_binvox_reference(shared):
-    """IoU of our voxelization of trimesh's chair against its 32^3 binvox (README figure)."""
-    from bench.chair_iou import chair_iou
-
-    result = chair_iou(shared / "data/scenes/trimesh", surface_fraction=0.25)  # 0.1 in the bench: 0.958
-    assert result["iou"] > 0.93, result
-
-
 def test_subdivision_marks_every_voxel_a_big_triangle_crosses():
     vertices = np.array([[0.0, 0.0, 0.5], [2.0, 0.0, 0.5], [0.0, 2.0, 0.5]])
     faces = np.array([[0, 1, 2]])

@@ -6,7 +6,7 @@ min corner; unit: voxel edge in metres; z up). Everything outside the volume is 
 lookup (:mod:`mob_builder.canonical.volumes`), so a scene must cover the space agents move in.
 
 Saved scenes are ``.npz`` files read with ``allow_pickle=False``: ``format`` (int), ``kind``
-(``"static"``), ``bits`` (``np.packbits`` of the C-order volume), ``shape [3]`` int64,
+(``"static"``, or ``"dynamic"``: :mod:`mob_builder.scene.dynamic` adds the moving parts), ``bits`` (``np.packbits`` of the C-order volume), ``shape [3]`` int64,
 ``origin [3]`` float64 (m), ``unit`` float64 (m) and ``name``. They load without the meshes or
 the store they were made from.
 """
@@ -124,7 +124,7 @@ def load_scene(path: str | os.PathLike, max_voxels: int = MAX_SCENE_VOXELS) -> S
             if version != SCENE_FORMAT:
                 raise SceneError(f"{path}: scene format {version}; this reader knows {SCENE_FORMAT}")
             kind = str(_field(data, "kind", path))
-            if kind != "static":
+            if kind not in ("static", "dynamic"):
                 raise SceneError(f"{path}: scene kind {kind!r} is not one this reader knows")
             shape = tuple(int(v) for v in np.asarray(_field(data, "shape", path)).reshape(-1))
             origin = np.asarray(_field(data, "origin", path), dtype=np.float64).reshape(-1)
@@ -141,9 +141,14 @@ def load_scene(path: str | os.PathLike, max_voxels: int = MAX_SCENE_VOXELS) -> S
                 raise SceneError(f"{path}: 'bits' holds {bits.size} {bits.dtype} values; a {shape} volume needs "
                                  f"{(count + 7) // 8} uint8")
             name = str(data["name"]) if "name" in data.files else path.stem
+            volume = np.unpackbits(bits, count=count).astype(bool).reshape(shape)
+            grid = VoxelGrid(tuple(origin), unit, shape)
+            if kind == "dynamic":
+                from mob_builder.scene.dynamic import read_dynamic
+
+                return read_dynamic(data, path, volume, grid, name, max_voxels)
         except (ValueError, TypeError, KeyError, OSError) as exc:
             if isinstance(exc, SceneError):
                 raise
             raise SceneError(f"{path}: damaged scene file ({type(exc).__name__}: {exc})") from None
-    volume = np.unpackbits(bits, count=count).astype(bool).reshape(shape)
-    return StaticScene(volume, VoxelGrid(tuple(origin), unit, shape), name=name)
+    return StaticScene(volume, grid, name=name)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mob_builder.errors import MobError
 from mob_builder.rotations import Y_UP_TO_Z_UP
+from mob_builder.scene.base import SceneError
 
 #: Length of one file unit in metres.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -34,7 +34,7 @@ MAX_FACES = 20_000_000
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
 
 
-class SceneMeshError(MobError, ValueError):
+class SceneMeshError(SceneError):
     """A mesh that cannot be used as a scene; the message names the file and the problem."""
 
 

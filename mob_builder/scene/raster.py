@@ -141,3 +141,43 @@ def _raster_chunk(tris, normal, d, a, b, lo_c, hi_c, span_a, columns, shape, out
     hit = _overlaps(tris[owner[cand]], voxel)
     voxel = voxel[hit]
     out[(voxel[:, 0] * shape[1] + voxel[:, 1]) * shape[2] + voxel[:, 2]] = True
+
+
+def surface_points(triangles: np.ndarray, step: float) -> np.ndarray:
+    """Points ``[S, 3]`` on triangles ``[T, 3, 3]``, every point of a triangle within about ``step`` of one.
+
+    Per triangle a square lattice of cell ``step`` in its own plane (axes along its longest
+    edge and across it), kept where it falls inside, plus points every ``step`` along its edges;
+    about ``area / step**2 + perimeter / step`` points, slivers included.
+    """
+    tri = np.asarray(triangles, dtype=np.float64)
+    lengths = np.linalg.norm(np.roll(tri, -1, axis=1) - tri, axis=2)
+    first = lengths.argmax(1)  # longest edge: corner k -> k + 1
+    rows = np.arange(len(tri))
+    a, b, c = tri[rows, first], tri[rows, (first + 1) % 3], tri[rows, (first + 2) % 3]
+    base = lengths[rows, first]
+    keep = base > 0
+    a, b, c, base = a[keep], b[keep], c[keep], base[keep]
+    u = (b - a) / base[:, None]
+    height_vec = (c - a) - np.einsum("ij,ij->i", c - a, u)[:, None] * u
+    height = np.linalg.norm(height_vec, axis=1)
+    w = height_vec / np.maximum(height, 1e-300)[:, None]
+    apex = np.einsum("ij,ij->i", c - a, u)  # in [0, base]: the longest edge is the base
+    nu = np.floor(base / step).astype(np.int64) + 1
+    nw = np.floor(height / step).astype(np.int64) + 1
+    owner, local = _repeat(nu * nw)
+    pu = step * (local % nu[owner])
+    pw = step * (local // nu[owner])
+    # inside: below both sides meeting at the apex (apex_u, height)
+    h, x0 = height[owner], apex[owner]
+    left = pw * x0 <= pu * h + 1e-12
+    right = pw * (base[owner] - x0) <= (base[owner] - pu) * h + 1e-12
+    inside = left & right
+    owner, pu, pw = owner[inside], pu[inside], pw[inside]
+    points = [a[owner] + pu[:, None] * u[owner] + pw[:, None] * w[owner]]
+    for p, q in ((a, b), (b, c), (c, a)):
+        n = np.ceil(np.linalg.norm(q - p, axis=1) / step).astype(np.int64) + 1
+        own, k = _repeat(n)
+        t = k / np.maximum(n[own] - 1, 1)
+        points.append(p[own] + t[:, None] * (q - p)[own])
+    return np.concatenate(points)
