@@ -1,0 +1,109 @@
+"""Scene voxelization and dynamic-scene steps: the new path against the subdivision path, same run.
+
+Run: ``python bench/scene.py [--unit 0.04] [--steps 50]``. Uses ``../shared/data/scenes``:
+
+* a SAMP chair by both paths: the old one (``subdivide_to_unit`` to a tenth of a voxel, then
+  the body voxelizer's vertex marking and column fill, what ``mob_builder.scene_mesh`` did) and
+  the new one (exact triangle-box surface voxels, winding number per part);
+* the TRUMANS room twice side by side (about 100 m2 of floor) by the new path, floor
+  detected, with the process's peak memory (the old path is out of reach there);
+* the revolving-door preset (10 m x 10 m, three moving parts): milliseconds per
+  ``occupancy_at`` step on the CPU, and on CUDA when present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mob_builder.grid import VoxelGrid
+from mob_builder.scene.mesh import clean_mesh, concatenate, load_mesh
+from mob_builder.scene.voxels import mesh_scene, voxelize_mesh
+from mob_builder.scene.yaml_scene import preset_scene
+from mob_builder.voxelize import MotionVoxelizer, subdivide_to_unit
+
+REPO = Path(__file__).resolve().parents[1]  # ../shared lies beside it
+SCENES = REPO.parent / "shared/data/scenes"
+
+
+def old_path(mesh, grid: VoxelGrid) -> np.ndarray:
+    """The subdivision voxelizer as it was: triangles split to 0.1 voxel, vertices marked, columns filled."""
+    vertices, faces = subdivide_to_unit(mesh.vertices, mesh.faces, grid.unit, fraction=0.1)
+    vox = MotionVoxelizer(grid, faces, fill=True)
+    vox.add(np.asarray(vertices, dtype=np.float32)[None])
+    return vox.result()
+
+
+def timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
+def peak_rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # kB on Linux
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--unit", type=float, default=0.04)
+    parser.add_argument("--steps", type=int, default=50)
+    args = parser.parse_args()
+    unit = args.unit
+    if not SCENES.is_dir():
+        sys.exit(f"{SCENES} is missing")
+    rows = []
+    chair = clean_mesh(load_mesh(next((SCENES / "samp").glob("StraightChairs_*.obj"))))
+    lower, upper = chair.bounds
+    grid = VoxelGrid.around(lower, upper, unit, padding=2 * unit)
+    t_old, old = timed(lambda: old_path(chair, grid))
+    t_new, new = timed(lambda: voxelize_mesh(chair, grid))
+    agree = (old & new).sum() / (old | new).sum()
+    rows.append(("SAMP chair, subdivision path (old)", t_old, f"{int(old.sum()):,} solid"))
+    rows.append(("SAMP chair, raster + winding (new)", t_new, f"{int(new.sum()):,} solid, IoU with old {agree:.3f}, "
+                                                             f"{t_old / t_new:.1f}x faster"))
+    before = peak_rss_gb()
+
+    def room():
+        one = load_mesh(SCENES / "trumans_room/room.glb", up="y")
+        width = one.bounds[1, 0] - one.bounds[0, 0]
+        two = concatenate([one, one.transformed(translation=[width + 0.1, 0.0, 0.0])], "two rooms")
+        return mesh_scene(two, unit, floor="auto", margin=0.2)
+
+    t_room, scene = timed(room)
+    volume, room_grid = scene.grid_at()
+    floor_area = room_grid.extent[0] * room_grid.extent[1]
+    rows.append((f"TRUMANS room x2 ({floor_area:.0f} m2), load + clean + voxelize + floor", t_room,
+                 f"{' x '.join(map(str, room_grid.shape))} voxels, peak RSS {peak_rss_gb():.2f} GB "
+                 f"(before: {before:.2f} GB)"))
+    import torch
+
+    door = preset_scene("revolving-door", unit=unit)
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for device in devices:
+        for t in range(5):  # warm up: device state prepared once
+            door.occupancy_at(0.1 * t, device=device)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        for step in range(args.steps):
+            volumes = door.occupancy_at(0.1 * step, device=device)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        per_step = (time.perf_counter() - start) / args.steps
+        rows.append((f"revolving door step ({device}), {len(door.parts)} moving parts", per_step,
+                     f"{' x '.join(map(str, door.grid.shape))} voxels, {len(volumes)} volume"))
+    width = max(len(r[0]) for r in rows)
+    print(f"scene bench at {unit} m ({torch.get_num_threads()} torch threads)")
+    for name, seconds, note in rows:
+        shown = f"{seconds * 1000:8.2f} ms" if seconds < 1 else f"{seconds:8.2f} s "
+        print(f"  {name:<{width}}  {shown}  {note}")
+
+
+if __name__ == "__main__":
+    main()
