@@ -39,9 +39,15 @@ def old_path(mesh, grid: VoxelGrid) -> np.ndarray:
     return vox.result()
 
 
-def timed(fn):
-    start = time.perf_counter()
+CPU_SECONDS: dict[str, float] = {}
+
+
+def timed(fn, name: str = ""):
+    """(wall seconds, result); the process CPU seconds go to CPU_SECONDS[name] (on a shared
+    machine wall time includes waiting for a core, CPU time does not)."""
+    start, cpu = time.perf_counter(), time.process_time()
     out = fn()
+    CPU_SECONDS[name] = time.process_time() - cpu
     return time.perf_counter() - start, out
 
 
@@ -61,8 +67,8 @@ def main() -> None:
     chair = clean_mesh(load_mesh(next((SCENES / "samp").glob("StraightChairs_*.obj"))))
     lower, upper = chair.bounds
     grid = VoxelGrid.around(lower, upper, unit, padding=2 * unit)
-    t_old, old = timed(lambda: old_path(chair, grid))
-    t_new, new = timed(lambda: voxelize_mesh(chair, grid))
+    t_old, old = timed(lambda: old_path(chair, grid), "SAMP chair, subdivision path (old)")
+    t_new, new = timed(lambda: voxelize_mesh(chair, grid), "SAMP chair, raster + winding (new)")
     agree = (old & new).sum() / (old | new).sum()
     rows.append(("SAMP chair, subdivision path (old)", t_old, f"{int(old.sum()):,} solid"))
     rows.append(("SAMP chair, raster + winding (new)", t_new, f"{int(new.sum()):,} solid, IoU with old {agree:.3f}, "
@@ -75,10 +81,12 @@ def main() -> None:
         two = concatenate([one, one.transformed(translation=[width + 0.1, 0.0, 0.0])], "two rooms")
         return mesh_scene(two, unit, floor="auto", margin=0.2)
 
-    t_room, scene = timed(room)
+    t_room, scene = timed(room, "room")
     volume, room_grid = scene.grid_at()
     floor_area = room_grid.extent[0] * room_grid.extent[1]
-    rows.append((f"TRUMANS room x2 ({floor_area:.0f} m2), load + clean + voxelize + floor", t_room,
+    name = f"TRUMANS room x2 ({floor_area:.0f} m2), load + clean + voxelize + floor"
+    CPU_SECONDS[name] = CPU_SECONDS.pop("room")
+    rows.append((name, t_room,
                  f"{' x '.join(map(str, room_grid.shape))} voxels, peak RSS {peak_rss_gb():.2f} GB "
                  f"(before: {before:.2f} GB)"))
     import torch
@@ -90,19 +98,23 @@ def main() -> None:
             door.occupancy_at(0.1 * t, device=device)
         if device == "cuda":
             torch.cuda.synchronize()
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         for step in range(args.steps):
             volumes = door.occupancy_at(0.1 * step, device=device)
         if device == "cuda":
             torch.cuda.synchronize()
         per_step = (time.perf_counter() - start) / args.steps
-        rows.append((f"revolving door step ({device}), {len(door.parts)} moving parts", per_step,
+        name = f"revolving door step ({device}), {len(door.parts)} moving parts"
+        CPU_SECONDS[name] = (time.process_time() - cpu) / args.steps
+        rows.append((name, per_step,
                      f"{' x '.join(map(str, door.grid.shape))} voxels, {len(volumes)} volume"))
     width = max(len(r[0]) for r in rows)
-    print(f"scene bench at {unit} m ({torch.get_num_threads()} torch threads)")
+    def shown(seconds: float) -> str:
+        return f"{seconds * 1000:8.2f} ms" if seconds < 1 else f"{seconds:8.2f} s "
+
+    print(f"scene bench at {unit} m ({torch.get_num_threads()} torch threads); wall time, then CPU time")
     for name, seconds, note in rows:
-        shown = f"{seconds * 1000:8.2f} ms" if seconds < 1 else f"{seconds:8.2f} s "
-        print(f"  {name:<{width}}  {shown}  {note}")
+        print(f"  {name:<{width}}  {shown(seconds)}  {shown(CPU_SECONDS[name])} cpu  {note}")
 
 
 if __name__ == "__main__":

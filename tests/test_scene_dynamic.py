@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -21,7 +22,7 @@ DOOR = {"min": [0.0, -0.175, 0.0], "max": [1.5, 0.175, 2.2]}
 
 def doors_spec(**extra) -> dict:
     spec = {"unit": 0.04, "bounds": [[-2, -2, -0.02], [2, 2, 2.3]],
-            "moving": [{"name": f"door{n}", "box": DOOR,
+            "moving": [{"name": f"door{n}", "box": copy.deepcopy(DOOR),
                         "motion": {"rotate": {"deg_per_s": 15, "phase_deg": 120 * n + 7}}} for n in range(3)]}
     spec.update(extra)
     return spec

@@ -14,12 +14,14 @@ from mob_builder.scene.voxels import mesh_scene, voxelize_mesh
 
 SAMP = sorted(Path(__file__).resolve().parents[2].joinpath("shared/data/scenes/samp").glob("*.obj"))
 TRUMANS_PARTS = ["basin", "bed", "flower", "kitchen_chair_1", "office_chair", "sofa", "table", "wc"]
+#: Objects of thin slivers, whose voxels a triangle barely enters: denser reference samples.
+THIN = {"flower": 24, "office_chair": 24}
 
 
-def reference_occupancy(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+def reference_occupancy(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, density: int = 12) -> np.ndarray:
     """Written apart from the code under test: per connected part, libigl's exact winding number at
     every voxel centre of the part's box (|w| >= 1/2), plus the voxels holding surface samples
-    spaced at most an eighth of a voxel along every triangle."""
+    at most ``1 / density`` of a voxel apart on every triangle."""
     import igl
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -44,7 +46,7 @@ def reference_occupancy(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid
         winding = igl.winding_number(points, own, box.reshape(-1, 3))
         out[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] |= (np.abs(winding) >= 0.5).reshape(box.shape[:3])
     triangles = points[faces]
-    samples = surface_samples(triangles, grid.unit / 12)
+    samples = surface_samples(triangles, grid.unit / density)
     index = np.floor((samples - origin) / grid.unit).astype(int)
     index = index[((index >= 0) & (index < grid.shape)).all(1)]
     out[tuple(index.T)] = True
@@ -108,7 +110,7 @@ def test_occupancy_matches_winding_number_reference(shared, name, up, unit):
     raw = load_mesh(path, up=up)
     grid = off_lattice_grid(raw, unit)
     ours = voxelize_mesh(clean_mesh(raw), grid)
-    reference = reference_occupancy(raw.vertices, raw.faces, grid)
+    reference = reference_occupancy(raw.vertices, raw.faces, grid, density=THIN.get(name, 12))
     assert iou(ours, reference) >= 0.99, (name, int(ours.sum()), int(reference.sum()))
 
 

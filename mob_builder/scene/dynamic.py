@@ -298,6 +298,8 @@ class DynamicScene(Scene):
             if abs(part.grid.unit * INSIDE_REFINE - grid.unit) > 1e-9 * grid.unit:
                 raise SceneError(f"scene {name}: part {part.name!r} was voxelized at {part.grid.unit} m, "
                                  f"not {grid.unit / INSIDE_REFINE} m")
+        # flat sample indices are formed in float32 when exact (below 2**24 padded voxels)
+        self._index_dtype = torch.float32 if int(np.prod(np.asarray(grid.shape) + 2)) < 2 ** 24 else torch.float64
         self.base, self.grid, self.parts, self.name, self.unit = base, grid, parts, name, grid.unit
         self._device: dict[str, dict] = {}
 
@@ -338,11 +340,13 @@ class DynamicScene(Scene):
         scale = 1.0 / unit
         shift = (offset - origin) * scale
         # an index outside the grid is clamped onto the padded volume's border, solid anyway:
-        # no mask and no compaction per step
+        # no mask and no compaction per step. The flat index is formed in floating point (exact:
+        # see __init__) and converted once.
         ix, iy, iz = (torch.floor(samples[0] * float(rotation[k, 0] * scale) + samples[1] * float(rotation[k, 1] * scale)
                                   + samples[2] * float(rotation[k, 2] * scale) + float(shift[k] + 1.0))
-                      .clamp_(0, int(shape[k]) + 1).to(torch.int64) for k in range(3))
-        padded.view(-1)[(ix * int(shape[1] + 2) + iy) * int(shape[2] + 2) + iz] = True
+                      .clamp_(0, int(shape[k]) + 1).to(self._index_dtype) for k in range(3))
+        flat = (ix.mul_(float(shape[1] + 2)).add_(iy)).mul_(float(shape[2] + 2)).add_(iz)
+        padded.view(-1)[flat.to(torch.int64)] = True
         # inside: world centres of the posed box looked up in the rest frame
         lo, hi = np.asarray(part.grid.origin), part.grid.upper
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])

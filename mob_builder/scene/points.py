@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mob_builder.rotations import Y_UP_TO_Z_UP
 from mob_builder.scene.base import MAX_SCENE_VOXELS, SceneError, StaticScene
 from mob_builder.scene.mesh import MAX_EXTENT_M, UNITS, UP_AXES
 from mob_builder.scene.voxels import DEFAULT_MARGIN, fill_floor, mesh_grid
-from mob_builder.rotations import Y_UP_TO_Z_UP
 
 #: Most points read from one file.
 MAX_POINTS = 200_000_000

@@ -123,6 +123,20 @@ def _raster_chunk(tris, normal, d, a, b, lo_c, hi_c, span_a, columns, shape, out
         return
     ia = lo_c[owner, a] + local % span_a[owner]
     ib = lo_c[owner, b] + local // span_a[owner]
+    # 2-D prefilter: keep the columns whose square the triangle's projection overlaps (the
+    # three edge normals of the projection; the box axes hold by construction)
+    keep = np.ones(len(owner), dtype=bool)
+    pa, pb = tris[:, :, a], tris[:, :, b]
+    centre_a, centre_b = ia + 0.5, ib + 0.5
+    for k in range(3):
+        na = -(pb[:, (k + 1) % 3] - pb[:, k])
+        nb = pa[:, (k + 1) % 3] - pa[:, k]
+        on_edge = na * pa[:, k] + nb * pb[:, k]
+        off_edge = na * pa[:, (k + 2) % 3] + nb * pb[:, (k + 2) % 3]
+        low, high, reach = np.minimum(on_edge, off_edge), np.maximum(on_edge, off_edge), 0.5 * (np.abs(na) + np.abs(nb))
+        centre = na[owner] * centre_a + nb[owner] * centre_b
+        keep &= (low[owner] <= centre + reach[owner]) & (high[owner] >= centre - reach[owner])
+    owner, ia, ib = owner[keep], ia[keep], ib[keep]
     n = normal[owner]
     offset = np.einsum("ij,ij->i", n, tris[owner, 0])  # plane: n . x = offset
     # the plane's d-coordinate over the column's square [ia, ia+1] x [ib, ib+1]

@@ -10,8 +10,10 @@ self-intersections and parts released inside-out. Two evaluations, one per kind 
   (below); the cost grows with the number of crossings, i.e. with surface area over unit squared;
 * **open parts** (holes, single sheets): libigl's exact winding number
   (``igl.winding_number``, a sum of solid angles) at the voxel centres of the part's bounding
-  box; an open part whose cost (centres x faces) exceeds :data:`EXACT_BUDGET` falls back to
-  the lattice estimate below.
+  box not already known solid; an open part whose cost (centres x faces) exceeds
+  :data:`EXACT_BUDGET` falls back to the lattice estimate below. A flat open part is skipped:
+  off its plane it subtends less than a hemisphere, so ``|w| < 1/2`` (its plane's voxels are
+  surface voxels anyway).
 
 The generalized winding number of a point is the average, over all ray directions, of the
 signed count of surface crossings along the ray (+1 entering a part, -1 leaving); it is exactly
@@ -95,11 +97,16 @@ def inside_voxels(coords: np.ndarray, faces: np.ndarray, part: np.ndarray, shape
     is_open = open_parts(faces, part)
     order = np.argsort(part, kind="stable")
     bounds = np.searchsorted(part[order], np.arange(len(is_open) + 1))
-    estimate_faces = [order[bounds[p]:bounds[p + 1]] for p in np.nonzero(~is_open)[0]]
-    inside = np.zeros(shape, dtype=bool)
-    shape_arr = np.asarray(shape)
     vertices = np.ascontiguousarray(coords, dtype=np.float64)
-    for p in np.nonzero(is_open)[0]:
+    closed = [order[bounds[p]:bounds[p + 1]] for p in np.nonzero(~is_open)[0]]
+    inside = np.zeros(shape, dtype=bool)
+    if closed:
+        inside |= np.abs(winding_estimate(vertices, faces[np.concatenate(closed)], shape)) >= 3
+    known = inside if skip is None else inside | skip
+    flat = planar_parts(vertices, faces, part, len(is_open))
+    over_budget = []
+    shape_arr = np.asarray(shape)
+    for p in np.nonzero(is_open & ~flat)[0]:  # a flat part's |w| < 1/2 off its plane: nothing to fill
         part_faces = faces[order[bounds[p]:bounds[p + 1]]]
         corners = vertices[part_faces].reshape(-1, 3)
         # centres i + 0.5 in the part's box and OPEN_MARGIN voxels beyond: an open part's |w|
@@ -109,17 +116,32 @@ def inside_voxels(coords: np.ndarray, faces: np.ndarray, part: np.ndarray, shape
         if (hi < lo).any():
             continue
         box = tuple(slice(a, b + 1) for a, b in zip(lo, hi))
-        todo = ~skip[box] if skip is not None else np.ones(tuple(hi - lo + 1), dtype=bool)
-        index = np.argwhere(todo)
+        index = np.argwhere(~known[box])
         if len(index) * len(part_faces) > exact_budget:
-            estimate_faces.append(order[bounds[p]:bounds[p + 1]])
+            over_budget.append(order[bounds[p]:bounds[p + 1]])
             continue
         if not len(index):
             continue
-        winding = igl.winding_number(vertices, np.ascontiguousarray(part_faces), index + lo + 0.5)
+        used, local = np.unique(part_faces, return_inverse=True)  # libigl's cost grows with the vertices passed
+        winding = igl.winding_number(vertices[used], local.reshape(-1, 3).astype(np.int64), index + lo + 0.5)
         hit = index[np.abs(winding) >= 0.5]
         inside[box][tuple(hit.T)] = True
-    if estimate_faces:
-        chosen = faces[np.concatenate(estimate_faces)]
-        inside |= np.abs(winding_estimate(vertices, chosen, shape)) >= 3
+    if over_budget:
+        inside |= np.abs(winding_estimate(vertices, faces[np.concatenate(over_budget)], shape)) >= 3
     return inside
+
+
+def planar_parts(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, count: int,
+                 tolerance: float = 1e-6) -> np.ndarray:
+    """``[P]`` bool: parts whose vertices lie on one plane (within ``tolerance`` voxels)."""
+    corners = vertices[faces].reshape(-1, 3)
+    owner = np.repeat(part, 3)
+    n = np.maximum(np.bincount(owner, minlength=count), 1)
+    mean = np.stack([np.bincount(owner, weights=corners[:, k], minlength=count) for k in range(3)], 1) / n[:, None]
+    centred = corners - mean[owner]
+    cov = np.zeros((count, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(owner, weights=centred[:, a] * centred[:, b], minlength=count)
+    smallest = np.linalg.eigvalsh(cov / n[:, None, None])[:, 0]
+    return smallest <= tolerance ** 2
