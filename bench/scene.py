@@ -6,7 +6,7 @@ Run: ``python bench/scene.py [--unit 0.04] [--steps 50]``. Uses ``../shared/data
   the body voxelizer's vertex marking and column fill, what ``mob_builder.scene_mesh`` did) and
   the new one (exact triangle-box surface voxels, winding number per part);
 * the TRUMANS room twice side by side (about 100 m2 of floor) by the new path, floor
-  detected, with the process's peak memory (the old path is out of reach there);
+  detected, with the process's peak memory (run first; the old path is out of reach there);
 * the revolving-door preset (10 m x 10 m, three moving parts): milliseconds per
   ``occupancy_at`` step on the CPU, and on CUDA when present.
 """
@@ -64,15 +64,6 @@ def main() -> None:
     if not SCENES.is_dir():
         sys.exit(f"{SCENES} is missing")
     rows = []
-    chair = clean_mesh(load_mesh(next((SCENES / "samp").glob("StraightChairs_*.obj"))))
-    lower, upper = chair.bounds
-    grid = VoxelGrid.around(lower, upper, unit, padding=2 * unit)
-    t_old, old = timed(lambda: old_path(chair, grid), "SAMP chair, subdivision path (old)")
-    t_new, new = timed(lambda: voxelize_mesh(chair, grid), "SAMP chair, raster + winding (new)")
-    agree = (old & new).sum() / (old | new).sum()
-    rows.append(("SAMP chair, subdivision path (old)", t_old, f"{int(old.sum()):,} solid"))
-    rows.append(("SAMP chair, raster + winding (new)", t_new, f"{int(new.sum()):,} solid, IoU with old {agree:.3f}, "
-                                                             f"{t_old / t_new:.1f}x faster"))
     before = peak_rss_gb()
 
     def room():
@@ -89,6 +80,19 @@ def main() -> None:
     rows.append((name, t_room,
                  f"{' x '.join(map(str, room_grid.shape))} voxels, peak RSS {peak_rss_gb():.2f} GB "
                  f"(before: {before:.2f} GB)"))
+    reference = np.random.default_rng(0).random(4_000_000, dtype=np.float32)
+    t_ref, _ = timed(lambda: [reference * 2.0 + 1.0 for _ in range(10)], "calibration")
+    CPU_SECONDS["calibration: 10 x (4 M float32 multiply-add), numpy"] = CPU_SECONDS.pop("calibration")
+    rows.append(("calibration: 10 x (4 M float32 multiply-add), numpy", t_ref, "how fast this machine is now"))
+    chair = clean_mesh(load_mesh(next((SCENES / "samp").glob("StraightChairs_*.obj"))))
+    lower, upper = chair.bounds
+    grid = VoxelGrid.around(lower, upper, unit, padding=2 * unit)
+    t_old, old = timed(lambda: old_path(chair, grid), "SAMP chair, subdivision path (old)")
+    t_new, new = timed(lambda: voxelize_mesh(chair, grid), "SAMP chair, raster + winding (new)")
+    agree = (old & new).sum() / (old | new).sum()
+    rows.append(("SAMP chair, subdivision path (old)", t_old, f"{int(old.sum()):,} solid"))
+    rows.append(("SAMP chair, raster + winding (new)", t_new, f"{int(new.sum()):,} solid, IoU with old {agree:.3f}, "
+                                                             f"{t_old / t_new:.1f}x faster"))
     import torch
 
     door = preset_scene("revolving-door", unit=unit)

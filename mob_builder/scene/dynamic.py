@@ -312,7 +312,8 @@ class DynamicScene(Scene):
             state = self._device[key] = {
                 "device": dev,
                 "padded": torch.as_tensor(padded, device=dev),
-                "inside": [torch.as_tensor(p.inside, device=dev) for p in self.parts],
+                # a free border around each part's rest volume: lookups clamp onto it, unmasked
+                "inside": [torch.as_tensor(np.pad(p.inside, 1), device=dev) for p in self.parts],
                 "samples": [torch.as_tensor(np.ascontiguousarray(p.samples.T), device=dev) for p in self.parts],
                 "shapes": torch.tensor([self.grid.shape], dtype=torch.int64, device=dev),
                 "origins": torch.tensor([self.grid.origin], dtype=torch.float64, device=dev),
@@ -362,27 +363,21 @@ class DynamicScene(Scene):
         # centre c = origin + (i + 0.5) unit; rest point = R^T (c - p); local index = floor((x - o_l) / fine)
         base = torch.as_tensor(origin - offset, dtype=torch.float32, device=device)
         ci = [base[a] + (axes[a] + 0.5) * unit for a in range(3)]
-        lshape = inside.shape
+        lshape = inside.shape  # padded by one free voxel: rest index i is padded index i + 1
         if abs(rotation[2, 2] - 1.0) < 1e-9:  # rotation about z: one 2-D map per column, one per layer
             cx, cy = torch.meshgrid(ci[0], ci[1], indexing="ij")
-            lx = torch.floor((rt[0, 0] * cx + rt[0, 1] * cy - local_origin[0]) / fine).to(torch.int64)
-            ly = torch.floor((rt[1, 0] * cx + rt[1, 1] * cy - local_origin[1]) / fine).to(torch.int64)
-            lz = torch.floor((ci[2] - local_origin[2]) / fine).to(torch.int64)
-            col_ok = (lx >= 0) & (lx < lshape[0]) & (ly >= 0) & (ly < lshape[1])
-            lay_ok = (lz >= 0) & (lz < lshape[2])
+            lx = torch.floor((rt[0, 0] * cx + rt[0, 1] * cy - local_origin[0]) / fine + 1).clamp_(0, lshape[0] - 1)
+            ly = torch.floor((rt[1, 0] * cx + rt[1, 1] * cy - local_origin[1]) / fine + 1).clamp_(0, lshape[1] - 1)
+            lz = torch.floor((ci[2] - local_origin[2]) / fine + 1).clamp_(0, lshape[2] - 1).to(torch.int64)
             columns = inside.view(lshape[0] * lshape[1], lshape[2])
-            picked = columns[(lx.clamp(0, lshape[0] - 1) * lshape[1] + ly.clamp(0, lshape[1] - 1)).reshape(-1)]
-            picked = picked[:, lz.clamp(0, lshape[2] - 1)].view(*lx.shape, -1)
-            hit = picked & col_ok[..., None] & lay_ok[None, None, :]
+            picked = columns[(lx * lshape[1] + ly).to(torch.int64).reshape(-1)]
+            hit = picked[:, lz].view(*lx.shape, -1)
         else:
             cx, cy, cz = torch.meshgrid(ci[0], ci[1], ci[2], indexing="ij")
             rest = [rt[k, 0] * cx + rt[k, 1] * cy + rt[k, 2] * cz for k in range(3)]
-            li = [torch.floor((rest[k] - local_origin[k]) / fine).to(torch.int64) for k in range(3)]
-            ok = torch.ones_like(li[0], dtype=torch.bool)
-            for k in range(3):
-                ok &= (li[k] >= 0) & (li[k] < lshape[k])
-            hit = inside[li[0].clamp(0, lshape[0] - 1), li[1].clamp(0, lshape[1] - 1),
-                         li[2].clamp(0, lshape[2] - 1)] & ok
+            li = [torch.floor((rest[k] - local_origin[k]) / fine + 1).clamp_(0, lshape[k] - 1).to(torch.int64)
+                  for k in range(3)]
+            hit = inside[li[0], li[1], li[2]]
         box = padded[1 + int(first[0]):1 + int(last[0]), 1 + int(first[1]):1 + int(last[1]),
                      1 + int(first[2]):1 + int(last[2])]
         box |= hit
