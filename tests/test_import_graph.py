@@ -6,7 +6,9 @@ including those inside functions):
 * ``mob_builder`` never imports ``pipeline`` or ``hoi_controller``;
 * ``hoi_controller`` imports of ``mob_builder`` are limited to its contract with the builder:
   ``conventions``, ``errors``, ``rotations``, ``canonical`` and ``store`` (and the package's
-  ``__version__``).
+  ``__version__``), plus what running a controller needs: ``scene`` (the scenes agents move
+  in), ``motion``, ``grid``, ``body``, ``process`` (the body's foot rest heights), ``resample``
+  and ``corpora`` (reading start states from corpus files).
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("mob_builder", "pipeline", "hoi_controller")
-CONTROLLER_MAY_USE = ("conventions", "errors", "rotations", "canonical", "store")
+CONTROLLER_MAY_USE = ("conventions", "errors", "rotations", "canonical", "store", "scene", "motion", "grid", "body",
+                      "corpora", "process", "resample")
 
 
 def imports(path: Path, package: str | None = None) -> list[tuple[int, str]]:

@@ -1,0 +1,91 @@
+"""A trained controller ready to run: :func:`load_policy` is the ONE loading entry point.
+
+A training checkpoint (``hoi-train``'s ``checkpoints/step-*.pt``) is enough to run: it carries
+the resolved config, the feature-layout version and the normalisation statistics, so
+generation needs no store. The file is read with ``torch.load(weights_only=True)`` (never
+code) through :func:`hoi_controller.train.load_checkpoint`, which checks the checkpoint format
+and the feature layout; every problem becomes one :class:`PolicyError` naming the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from hoi_controller.config import Config
+from hoi_controller.model import Controller
+from mob_builder.errors import MobError
+
+#: Largest checkpoint file read (bytes): a paper-sized controller with its optimiser state is
+#: about 100 MB; anything far larger is not one of ours and is refused before reading it.
+MAX_CHECKPOINT_BYTES = 4 * 1024**3
+
+
+class PolicyError(MobError, ValueError):
+    """A policy cannot be loaded (missing file, not a checkpoint, other feature layout...)."""
+
+
+@dataclass
+class Policy:
+    """A controller in eval mode on its device, with the config it was trained with.
+
+    ``source``: the path (or name) it was loaded from; ``sha256``: hex digest of that file.
+    """
+
+    controller: Controller
+    config: Config
+    source: str
+    sha256: str
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.controller.parameters()).device
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_policy(source: str | Path, device: str | torch.device = "cpu") -> Policy:
+    """The policy of a training checkpoint at ``source``, on ``device`` (eval mode, no grad).
+
+    Raises :class:`PolicyError` (naming the file) for a missing or oversized file, a file that
+    is not a readable hoi-train checkpoint, one of another feature layout, or one whose config
+    or weights do not make a controller.
+    """
+    from hoi_controller.train import TrainingError, load_checkpoint
+
+    path = Path(source)
+    if not path.is_file():
+        raise PolicyError(f"{path}: no such checkpoint file")
+    size = path.stat().st_size
+    if size > MAX_CHECKPOINT_BYTES:
+        raise PolicyError(f"{path}: {size:,} bytes, over the {MAX_CHECKPOINT_BYTES:,}-byte limit for a checkpoint")
+    try:
+        payload = load_checkpoint(path)
+    except TrainingError as exc:
+        raise PolicyError(str(exc)) from None
+    try:
+        config = Config.from_dict(payload["config"])
+    except (MobError, TypeError, ValueError, AttributeError) as exc:
+        raise PolicyError(f"{path}: its config does not read: {exc}") from None
+    try:
+        controller = Controller(config.model, payload["stats"])
+        controller.load_state_dict(payload["model"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as exc:
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise PolicyError(f"{path}: its weights do not fit its config ({type(exc).__name__}: {first})") from None
+    try:
+        controller = controller.to(device).eval()
+    except (RuntimeError, AssertionError) as exc:
+        raise PolicyError(f"{path}: cannot move the controller to {device}: {exc}") from None
+    for p in controller.parameters():
+        p.requires_grad_(False)
+    return Policy(controller=controller, config=config, source=str(path), sha256=file_sha256(path))
