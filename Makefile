@@ -7,15 +7,21 @@ DEMO_DIR ?= demo_corpus
 DEMO_N ?= 24
 WORKERS ?= 2
 
-.PHONY: install mob test bench clean
+.PHONY: install system-deps mob test bench clean
 
 $(BIN)/.installed: pyproject.toml constraints-cpu.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -c constraints-cpu.txt -e '.[dev,train]'
+	$(BIN)/python -m pip install -q -c constraints-cpu.txt -e '.[dev,train,video]'
 	touch $@
 
 install: $(BIN)/.installed
+
+# Debian libraries for headless rendering (hoi-generate --video): Mesa's EGL and its software
+# rasterizer, so pyrender draws without a display or a GPU. Needs root (CI runs it in .ci/run).
+SYSTEM_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglu1-mesa
+system-deps:
+	dpkg -s $(SYSTEM_PACKAGES) >/dev/null 2>&1 || (apt-get update -q && apt-get install -y -q --no-install-recommends $(SYSTEM_PACKAGES))
 
 # With MOB_DATA_ROOT set, build every corpus found there per manifests/mob.yaml;
 # otherwise generate the embedded demo corpus (AMASS format) and build that.

@@ -140,3 +140,16 @@ def demo_store(tmp_path_factory):
     ingest(root / "demo", root / "mob.zarr", "amass", workers=0, progress=False)
     build_windows(str(root / "mob.zarr"), workers=0, progress=False)
     yield from _unchanged(root / "mob.zarr")
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(demo_store, tmp_path_factory) -> Path:
+    """A checkpoint of the ``tiny`` config trained 3 iterations on :func:`demo_store` (what running,
+    evaluating and serving a controller need; not a good controller)."""
+    from hoi_controller.config import load_config
+    from hoi_controller.train import RunOptions, train
+
+    config = load_config(None, ["train.batch_size=16", "train.num_workers=0"], preset="tiny")
+    out = train(config, RunOptions(stores=[str(demo_store)], out=tmp_path_factory.mktemp("tiny-run"), max_steps=3,
+                                   progress=False, tensorboard=False))
+    return Path(out["checkpoint"])
