@@ -45,6 +45,7 @@ bench: install
 	$(BIN)/python bench/loader.py
 	$(BIN)/python bench/train_step.py
 	$(BIN)/python bench/chair_iou.py
+	$(BIN)/python bench/rollout.py
 
 clean:
 	rm -rf $(STORE) $(DEMO_DIR) runs .pytest_cache

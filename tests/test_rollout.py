@@ -254,3 +254,19 @@ def test_sit_goal_from_a_samp_object_puts_the_root_on_its_seat(policy, shared):
     assert feet[0] > now.goal_world[0, 0, 0] + 0.3  # facing -y of the chair turned to +x
     assert now.goal_mask[0].tolist() == [True, False, False, True, True]
 
+
+
+def test_torch_matrix_to_axis_angle_matches_numpy_at_every_angle():
+    from mob_builder.canonical.geometry import matrix_to_axis_angle
+    from mob_builder.rotations import axis_angle_to_matrix
+    from mob_builder.rotations import matrix_to_axis_angle as numpy_version
+
+    rng = np.random.default_rng(0)
+    aa = rng.normal(size=(500, 3))
+    aa[:3] = 0.0
+    aa[3:6] = np.eye(3) * np.pi  # half turns about each axis
+    aa[6] = [1e-9, 0.0, 0.0]
+    matrices = axis_angle_to_matrix(aa)
+    got = matrix_to_axis_angle(torch.as_tensor(matrices)).numpy()
+    np.testing.assert_allclose(axis_angle_to_matrix(got), matrices, atol=1e-12)
+    np.testing.assert_allclose(got[6:], numpy_version(matrices)[6:], atol=1e-9)

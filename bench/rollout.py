@@ -1,0 +1,123 @@
+"""Rollout throughput: the batched engine against a naive per-agent loop, same run.
+
+Run: ``python bench/rollout.py [--config paper|tiny] [--device auto] [--agents 1,64,1024]``.
+A freshly initialised controller of the config (weights do not change the cost; noise on,
+field regulation on) drives N agents through an 8 x 8 m room at 4 cm with pillars, each on
+its own waypoint route. One step is :meth:`RolloutEngine.step` for all N agents (canonical
+occupancy, network, field regulation, advance, goals, penetration); the table splits its time
+into occupancy, network, field and the rest. The baseline steps the same agents one at a
+time (one single-agent engine each, a Python loop), as a caller without batching would.
+Real time is 10 steps a second for every agent. On CUDA it adds N = 10,000.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from hoi_controller.config import load_config
+from hoi_controller.model import Controller
+from hoi_controller.policy import Policy
+from hoi_controller.rollout import RolloutEngine, standing_start
+from mob_builder.grid import VoxelGrid
+from mob_builder.scene import StaticScene
+
+UNIT = 0.04
+SIZE = 8.0
+
+
+def bench_scene() -> StaticScene:
+    """8 x 8 x 2.4 m, floor solid below z = 0, a 4 x 4 lattice of 0.4 m pillars."""
+    n, nz = round(SIZE / UNIT), round(2.4 / UNIT)
+    ticks = -SIZE / 2 + (np.arange(n) + 0.5) * UNIT
+    x, y = np.meshgrid(ticks, ticks, indexing="ij")
+    z = -2 * UNIT + (np.arange(nz) + 0.5) * UNIT
+    pillars = np.zeros((n, n), bool)
+    for cx in (-3.0, -1.0, 1.0, 3.0):
+        for cy in (-3.0, -1.0, 1.0, 3.0):
+            pillars |= (np.abs(x - cx) < 0.2) & (np.abs(y - cy) < 0.2)
+    volume = pillars[:, :, None] | (z < 0)[None, None, :]
+    return StaticScene(volume, VoxelGrid((-SIZE / 2, -SIZE / 2, -2 * UNIT), UNIT, volume.shape), "bench room")
+
+
+def starts(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` free standing positions (between the pillars) and headings."""
+    lanes = np.array([-2.0, 0.0, 2.0])
+    xy = np.stack([rng.choice(lanes, n) + rng.uniform(-0.3, 0.3, n), rng.uniform(-3.5, 3.5, n)], axis=1)
+    return np.concatenate([xy, np.zeros((n, 1))], axis=1), rng.uniform(-np.pi, np.pi, n)
+
+
+def engine_for(policy: Policy, scene, positions, headings, device) -> RolloutEngine:
+    engine = RolloutEngine(policy, device=device, seed=0, noise_scale=1.0, field_regulation=True)
+    ids = engine.add_agents(standing_start(positions, headings), scene)
+    for agent, p in zip(ids.tolist(), positions):
+        engine.set_waypoints([agent], [[p[0], -p[1], 0.0], [p[0] + 0.5, p[1], 0.0]])
+    return engine
+
+
+def time_batched(engine: RolloutEngine, steps: int) -> tuple[float, dict[str, float]]:
+    engine.step()  # warm-up: prepared volumes, allocator
+    totals = {"occupancy": 0.0, "network": 0.0, "field": 0.0, "other": 0.0}
+    start = time.perf_counter()
+    for _ in range(steps):
+        for key, value in engine.step().timing.items():
+            totals[key] += value
+    return (time.perf_counter() - start) / steps, {k: v / steps for k, v in totals.items()}
+
+
+def time_naive(policy: Policy, scene, positions, headings, device, steps: int) -> float:
+    """Seconds per step of all agents, stepped one by one (one engine each)."""
+    engines = [engine_for(policy, scene, positions[i:i + 1], headings[i:i + 1], device) for i in range(len(positions))]
+    for e in engines:
+        e.step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        for e in engines:
+            e.step()
+    return (time.perf_counter() - start) / steps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="paper", choices=["paper", "tiny"])
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--agents", default="")
+    parser.add_argument("--naive-max", type=int, default=64, help="largest N also run as a per-agent loop")
+    args = parser.parse_args()
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    sizes = [int(v) for v in args.agents.split(",") if v] or ([1, 64, 1024] + ([10_000] if device.type == "cuda" else []))
+    config = load_config(None, [], preset=args.config)
+    torch.manual_seed(0)
+    controller = Controller(config.model).to(device).eval()
+    policy = Policy(controller=controller, config=config, source=f"random {args.config} init", sha256="")
+    scene = bench_scene()
+    rng = np.random.default_rng(0)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"rollout step, config {args.config} ({controller.num_parameters() / 1e6:.1f} M parameters), noise on, "
+          f"field regulation on, {name}")
+    print("| N | ms/step | agent-steps/s | x real time | occupancy ms | network ms | field ms | other ms | "
+          "naive loop agent-steps/s | batched / naive |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for n in sizes:
+        positions, headings = starts(n, rng)
+        steps = max(2, min(20, 2000 // n))
+        seconds, split = time_batched(engine_for(policy, scene, positions, headings, device), steps)
+        rate = n / seconds
+        naive = ""
+        ratio = ""
+        if n <= args.naive_max:
+            naive_rate = n / time_naive(policy, scene, positions, headings, device, max(1, min(5, 200 // n)))
+            naive, ratio = f"{naive_rate:,.0f}", f"{rate / naive_rate:.1f}x"
+        print(f"| {n:,} | {seconds * 1e3:.1f} | {rate:,.0f} | {rate / (10 * n):.2f} | {split['occupancy'] * 1e3:.1f} | "
+              f"{split['network'] * 1e3:.1f} | {split['field'] * 1e3:.1f} | {split['other'] * 1e3:.1f} | "
+              f"{naive or 'not run'} | {ratio or '-'} |")
+    print("goals: batch-1 step under 10 ms on CPU; 64 agents in real time (x real time >= 1) on 2 CPU cores; "
+          "10,000 agents in real time on one GPU")
+
+
+if __name__ == "__main__":
+    main()
