@@ -162,7 +162,9 @@ class RolloutEngine:
         self.noise_scale = float(noise_scale)
         self.field_regulation = bool(field_regulation)
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
-        self._timer = _Timer(controller, self.device)
+        self._timer = getattr(controller, "_rollout_timer", None)
+        if self._timer is None:  # one pair of hooks per controller, however many engines share it
+            self._timer = controller._rollout_timer = _Timer(controller, self.device)
         self._next_id = 0
         self._slot_of = np.zeros(0, dtype=np.int64)  # per id ever given: its slot, -1 once removed
         self._scenes: dict[int, Scene] = {}  # key -> scene (key = id(scene), kept alive here)
@@ -316,14 +318,12 @@ class RolloutEngine:
     # --- goals ---------------------------------------------------------------------------------
 
     def _scene_bounds(self, rows: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper corners ``[n, 3]`` (m) of the scene volumes of ``rows`` (at their time)."""
-        lo, hi = [], []
-        for row, key in zip(rows.tolist(), self._scene_of[rows.cpu().numpy()].tolist()):
-            v = self._scenes[key].occupancy_at(float(self._slots["t"][row]), device=self.device)
-            origin = v.origins[0].cpu().numpy()
-            lo.append(origin)
-            hi.append(origin + v.shapes[0].cpu().numpy() * float(v.units[0]))
-        return np.array(lo), np.array(hi)
+        """Lower and upper corners ``[n, 3]`` (m) of the scene volumes of ``rows`` (at their times)."""
+        volumes, index = self._volumes(rows)
+        lo = volumes.origins.cpu().numpy()
+        hi = lo + volumes.shapes.cpu().numpy() * volumes.units.cpu().numpy()[:, None]
+        index = index.cpu().numpy()
+        return lo[index], hi[index]
 
     def set_goal(self, ids, targets, mask=None, radius: float = GOAL_RADIUS) -> None:
         """Give agents ``ids [n]`` the goal ``targets [n, 5, 3]`` (or ``[5, 3]`` for all), world m in
@@ -436,23 +436,22 @@ class RolloutEngine:
         """The scene volumes of ``rows`` at their times and each row's volume index (one volume per
         static scene and per (dynamic scene, time)); static combinations are kept between steps."""
         keys = self._scene_of[rows.cpu().numpy()]
+        scene_keys, scene_index = np.unique(keys, return_inverse=True)
+        dynamic = np.array([self._scenes[int(k)].dynamic for k in scene_keys])
+        if not dynamic.any():
+            combo = tuple(int(k) for k in scene_keys)
+            volumes = self._combined.get(combo)
+            if volumes is None:
+                volumes = self._combined[combo] = _concat([self._scenes[k].occupancy_at(0.0, device=self.device)
+                                                           for k in combo])
+            return volumes, torch.as_tensor(scene_index.reshape(-1), device=self.device)
+        # dynamic scenes: one volume per (scene, time) pair; static ones keep time 0
         times = self._slots["t"][rows].cpu().numpy()
-        groups: dict[tuple, list[int]] = {}
-        for i, (key, t) in enumerate(zip(keys.tolist(), times.tolist())):
-            groups.setdefault((key, t if self._scenes[key].dynamic else None), []).append(i)
-        order = sorted(groups, key=lambda g: (g[0], -1.0 if g[1] is None else g[1]))
-        index = np.empty(len(keys), dtype=np.int64)
-        for v, g in enumerate(order):
-            index[groups[g]] = v
-        static = all(t is None for _, t in order)
-        combo = tuple(k for k, _ in order)
-        volumes = self._combined.get(combo) if static else None
-        if volumes is None:
-            parts = [self._scenes[k].occupancy_at(0.0 if t is None else t, device=self.device) for k, t in order]
-            volumes = _concat(parts)
-            if static:
-                self._combined[combo] = volumes
-        return volumes, torch.as_tensor(index, device=self.device)
+        times = np.where(dynamic[scene_index.reshape(-1)], np.round(times, 9), 0.0)
+        pairs, index = np.unique(np.stack([scene_index.reshape(-1).astype(np.float64), times], axis=1), axis=0,
+                                 return_inverse=True)
+        parts = [self._scenes[int(scene_keys[int(k)])].occupancy_at(float(t), device=self.device) for k, t in pairs]
+        return _concat(parts), torch.as_tensor(index.reshape(-1), device=self.device)
 
     def _occupancy(self, volumes: SceneVolumes, volume_index: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Canonical occupancy ``[n, 15625]`` of agents in frames ``frame [n, 4]`` (one call per scene unit)."""

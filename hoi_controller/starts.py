@@ -43,6 +43,9 @@ class StartError(MobError, ValueError):
     """A start state cannot be made (bad shapes, NaN, unknown sequence or frame, unreadable file)."""
 
 
+_FIELDS = ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest")
+
+
 @dataclass
 class AgentStart:
     """A batch of ``N`` start states (float64 CPU tensors).
@@ -61,17 +64,15 @@ class AgentStart:
     foot_rest: torch.Tensor
 
     def __post_init__(self) -> None:
-        for name in ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest"):
-            value = torch.as_tensor(np.asarray(getattr(self, name)) if not isinstance(getattr(self, name), torch.Tensor)
-                                    else getattr(self, name), dtype=torch.float64).cpu()
-            setattr(self, name, value)
+        for name in _FIELDS:
+            value = getattr(self, name)
+            setattr(self, name, torch.as_tensor(value if isinstance(value, torch.Tensor) else np.asarray(value),
+                                                dtype=torch.float64).cpu())
         n = self.joints.shape[0] if self.joints.dim() == 3 else -1
-        for name in ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses"):
-            if tuple(getattr(self, name).shape) != (n, NUM_BODY_JOINTS, 3):
-                raise StartError(f"start {name} must be [N, {NUM_BODY_JOINTS}, 3], got {list(getattr(self, name).shape)}")
-        if tuple(self.foot_rest.shape) != (n, 4):
-            raise StartError(f"start foot_rest must be [N, 4], got {list(self.foot_rest.shape)}")
-        for name in ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest"):
+        for name in _FIELDS:
+            want = (n, 4) if name == "foot_rest" else (n, NUM_BODY_JOINTS, 3)
+            if tuple(getattr(self, name).shape) != want:
+                raise StartError(f"start {name} must be {list(want)}, got {list(getattr(self, name).shape)}")
             if not torch.isfinite(getattr(self, name)).all():
                 raise StartError(f"start {name} holds NaN or infinite values")
 
@@ -113,9 +114,6 @@ class AgentStart:
                                                      self.poses], dim=1)
         f = run_features(joints, poses, self.foot_rest[:, None, :])
         return {"x": f["x"][:, 0], "h": f["h"][:, 0], "frame": f["frame"][:, 0]}
-
-
-_FIELDS = ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest")
 
 
 def _aa_matrix(aa: np.ndarray) -> np.ndarray:
