@@ -109,14 +109,19 @@ def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints:
 
 
 def _concat(volumes: list[SceneVolumes]) -> SceneVolumes:
-    """One SceneVolumes holding the single volumes of ``volumes`` in order (packed forms concatenated)."""
+    """One SceneVolumes holding the single volumes of ``volumes`` in order: their packed forms
+    concatenated when all have one, else their padded dense forms (dynamic scenes build only those)."""
     if len(volumes) == 1:
         return volumes[0]
-    sizes = [int(v.bits.numel()) for v in volumes]
-    offsets = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64,
-                           device=volumes[0].device)
-    return SceneVolumes(torch.cat([v.bits for v in volumes]), offsets, torch.cat([v.shapes for v in volumes]),
-                        torch.cat([v.origins for v in volumes]), torch.cat([v.units for v in volumes]))
+    device = volumes[0].device
+    fields = [torch.cat([getattr(v, f) for v in volumes]) for f in ("shapes", "origins", "units")]
+    if all(v.bits is not None for v in volumes):
+        sizes = [int(v.bits.numel()) for v in volumes]
+        offsets = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64, device=device)
+        return SceneVolumes(torch.cat([v.bits for v in volumes]), offsets, *fields)
+    sizes = [int(v.solid.numel()) for v in volumes]
+    starts = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64, device=device)
+    return SceneVolumes._padded(torch.cat([v.solid for v in volumes]), starts, *fields)
 
 
 class _Timer:
@@ -162,6 +167,7 @@ class RolloutEngine:
         self.noise_scale = float(noise_scale)
         self.field_regulation = bool(field_regulation)
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
+        self.last_occupancy: torch.Tensor | None = None  # [n, 15625] of the last step's stepped agents
         self._timer = getattr(controller, "_rollout_timer", None)
         if self._timer is None:  # one pair of hooks per controller, however many engines share it
             self._timer = controller._rollout_timer = _Timer(controller, self.device)
@@ -221,6 +227,13 @@ class RolloutEngine:
 
     def __len__(self) -> int:
         return int(self._slots["active"].sum())
+
+    @property
+    def frames(self) -> torch.Tensor:
+        """Canonical frames ``[N, 4]`` (origin x, y m, heading rad, root z m) of the live agents now,
+        where the next step samples their occupancy."""
+        s = self._slots
+        return s["frame"][s["active"]].clone()
 
     def _rows(self, ids) -> torch.Tensor:
         """Slots of agent ``ids`` (RolloutError naming unknown ones)."""
@@ -495,6 +508,7 @@ class RolloutEngine:
             volumes, volume_index = self._volumes(run)
             t0 = self._sync()
             occupancy = self._occupancy(volumes, volume_index, frame)
+            self.last_occupancy = occupancy  # what the network saw this step, rows in slot order
             t1 = self._sync()
             self._timer.total = 0.0
             y = self._predict(x, h, frame, s["goal_world"][run], s["goal_mask"][run], occupancy, volumes,

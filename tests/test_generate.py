@@ -1,4 +1,4 @@
-"""``hoi-generate``: a tiny trained checkpoint in a SAMP scene and through a revolving door writes
+"""``hoi-generate``: a tiny trained checkpoint in a SAMP scene and through the revolving-door preset writes
 npz + mp4 + png; bad input is one message and exit 2."""
 
 from __future__ import annotations
@@ -7,12 +7,13 @@ import math
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
-from hoi_controller.cli_generate import app, run_generate
+from hoi_controller.cli_generate import app
 from mob_builder.corpora.amass import AmassAdapter
 from mob_builder.grid import VoxelGrid
-from mob_builder.scene import Scene, StaticScene
+from mob_builder.scene import StaticScene
 
 UNIT = 0.04
 GRID = VoxelGrid((-2.0, -2.0, -0.08), UNIT, (100, 100, 57))  # 4 x 4 m, up to 2.2 m, floor solid below z = 0
@@ -28,11 +29,11 @@ def floor_volume() -> np.ndarray:
 @pytest.fixture(scope="module")
 def chair_scene(shared, tmp_path_factory):
     """A SAMP straight chair standing at (1, 0.5) on the floor of a 4 x 4 m room, saved as a scene file."""
-    from mob_builder.scene_mesh import clean_scene_mesh, load_mesh, voxelize_mesh
+    from mob_builder.scene.mesh import clean_mesh, load_mesh
+    from mob_builder.scene.voxels import voxelize_mesh
 
-    mesh = clean_scene_mesh(load_mesh(shared / "data/scenes/samp/StraightChairs_243ab0d808fae5b76f1d1c49624bcfed.obj"))
-    mesh.apply_translation([1.0, 0.5, 0.0])
-    volume = floor_volume() | voxelize_mesh(mesh, GRID)
+    mesh = clean_mesh(load_mesh(shared / "data/scenes/samp/StraightChairs_243ab0d808fae5b76f1d1c49624bcfed.obj"))
+    volume = floor_volume() | voxelize_mesh(mesh.transformed(translation=[1.0, 0.5, 0.0]), GRID)
     return StaticScene(volume, GRID, "chair").save(tmp_path_factory.mktemp("scene") / "chair.npz")
 
 
@@ -66,48 +67,40 @@ def test_hoi_generate_sits_in_a_samp_scene_writing_npz_mp4_png(tiny_checkpoint, 
     assert plot.stat().st_size > 10_000
 
 
-class RevolvingDoor(Scene):
-    """Test door: three 0.36 m thick wings of radius 1.2 m about (1.4, 0), turning 15 deg/s."""
-
-    dynamic, unit, name = True, UNIT, "door"
-
-    def __init__(self) -> None:
-        self.cache: dict[float, tuple] = {}
-
-    def grid_at(self, t=0.0):
-        key = round(t, 6)
-        if key not in self.cache:
-            x0, y0, z0 = GRID.origin
-            x = x0 + (np.arange(GRID.shape[0]) + 0.5) * UNIT - 1.4
-            y = y0 + (np.arange(GRID.shape[1]) + 0.5) * UNIT
-            px, py = np.meshgrid(x, y, indexing="ij")
-            wings = np.zeros(px.shape, bool)
-            for k in range(3):
-                a = math.radians(15.0 * t) + k * 2 * math.pi / 3
-                along = px * math.cos(a) + py * math.sin(a)
-                across = -px * math.sin(a) + py * math.cos(a)
-                wings |= (along >= 0) & (along <= 1.2) & (np.abs(across) <= 0.18)
-            volume = floor_volume()
-            z = z0 + (np.arange(GRID.shape[2]) + 0.5) * UNIT
-            volume |= wings[:, :, None] & ((z >= 0) & (z < 2.0))[None, None]
-            self.cache[key] = (volume, GRID)
-        return self.cache[key]
-
-    def occupancy_at(self, t=0.0, device=None):
-        volume, grid = self.grid_at(t)
-        return StaticScene(volume, grid).occupancy_at(t, device)
+def test_hoi_generate_through_the_revolving_door_preset(tiny_checkpoint, tmp_path):
+    out, video, plot = tmp_path / "door.npz", tmp_path / "door.mp4", tmp_path / "door.png"
+    result = CliRunner().invoke(app, [
+        "--checkpoint", str(tiny_checkpoint), "--scene", "revolving-door", "--start", "0,-2.5,90",
+        "--waypoints", "0,-1;0,2.5", "--seconds", "0.2", "--out", str(out), "--video", str(video), "--plot", str(plot),
+        "--video-size", "160x120", "--no-progress", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    (back,) = AmassAdapter().read(out, tmp_path)
+    with np.load(out) as data:
+        np.testing.assert_allclose(back.poses.reshape(7, 156), data["poses"], atol=1e-5)
+    frames = video_frames(video)
+    assert len(frames) == 7 and frames[0].shape == (120, 160, 3)
+    assert plot.stat().st_size > 10_000
 
 
-def test_generate_through_a_moving_door_renders_the_door_as_it_turns(tiny_checkpoint, tmp_path):
-    door = RevolvingDoor()
-    summary = run_generate(tiny_checkpoint, door, tmp_path / "door.npz", start="-1.2,0,0", waypoints="0,0;1.8,0",
-                           seconds=0.2, video=tmp_path / "door.mp4", plot=tmp_path / "door.png",
-                           video_size="160x120", device="cpu", progress=False)
-    assert "video ->" in summary and (tmp_path / "door.png").is_file()
-    assert {0.0, 0.1, 0.2} <= {round(t, 6) for t in door.cache}  # every step saw the door at its time
-    frames = video_frames(tmp_path / "door.mp4")
-    assert len(frames) == 7
-    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0.5  # the scene moved
+def test_each_step_sees_the_revolving_door_posed_at_its_time(tiny_checkpoint):
+    from hoi_controller.policy import load_policy
+    from hoi_controller.rollout import RolloutEngine, standing_start
+    from mob_builder.canonical.features import frame_heading, frame_root
+    from mob_builder.canonical.occupancy import canonical_occupancy
+    from mob_builder.scene import load_scene_source
+
+    door = load_scene_source("revolving-door")
+    engine = RolloutEngine(load_policy(tiny_checkpoint), noise_scale=0.0)
+    engine.add_agents(standing_start([[0.3, -1.9, 0.0], [-1.0, 1.2, 0.0]], [math.pi / 2, 0.0]), door)
+    seen = []
+    for k in range(4):
+        frame = engine.frames
+        engine.step()
+        zero = torch.zeros(2, dtype=torch.int64)
+        at_time = canonical_occupancy(door.occupancy_at(k / 10), zero, frame_root(frame), frame_heading(frame))
+        torch.testing.assert_close(engine.last_occupancy, at_time, rtol=0, atol=0)
+        seen.append(at_time)
+    assert not torch.equal(seen[0], seen[3])  # the door turned in front of them (1.5 degrees a step)
 
 
 @pytest.mark.parametrize("args, message", [
