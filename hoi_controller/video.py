@@ -21,6 +21,7 @@ from mob_builder.errors import MobError
 from mob_builder.motion import MotionSequence
 
 SCENE_TOP = 2.2  # m: solid voxels above this are not drawn (ceilings would hide the body)
+SCENE_REACH = 3.0  # m: only the scene within this horizontal distance of the path's box is drawn
 CAMERA_OFFSET = np.array([-2.6, -2.6, 2.0])  # m from the root
 #: corners (index i*4 + j*2 + k of the unit cube) of the face on each side of a voxel, as a loop
 FACES = {(0, 0): (0, 1, 3, 2), (0, 1): (4, 6, 7, 5), (1, 0): (0, 4, 5, 1), (1, 1): (2, 3, 7, 6),
@@ -104,6 +105,8 @@ def render_video(path: str | os.PathLike, motion: MotionSequence, scene, goals: 
     tmp = path.with_name(path.name + ".tmp.mp4")
     writer = imageio.get_writer(str(tmp), fps=motion.fps, codec="libx264", quality=6, macro_block_size=8,
                                 ffmpeg_log_level="error")
+    roots = motion.trans + np.asarray(body.rest_pelvis(motion))  # pelvis = trans + J0
+    reach = (roots[:, :2].min(0) - SCENE_REACH, roots[:, :2].max(0) + SCENE_REACH)
     scene_node, scene_time = None, None
     goal_nodes = []
     try:
@@ -116,7 +119,8 @@ def render_video(path: str | os.PathLike, motion: MotionSequence, scene, goals: 
                     if scene_node is not None:
                         world.remove_node(scene_node)
                     volume, grid = scene.grid_at(t)
-                    v, tri = voxel_surface(np.asarray(volume, bool), grid.origin, grid.unit)
+                    volume, origin = crop(np.asarray(volume, bool), grid, reach)
+                    v, tri = voxel_surface(volume, origin, grid.unit)
                     if len(tri):
                         scene_node = world.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(v, tri, process=False),
                                                                           material=stone, smooth=False))
@@ -144,6 +148,15 @@ def render_video(path: str | os.PathLike, motion: MotionSequence, scene, goals: 
         renderer.delete()
     os.replace(tmp, path)
     return path
+
+
+def crop(volume: np.ndarray, grid, reach) -> tuple[np.ndarray, np.ndarray]:
+    """The part of ``volume`` (on ``grid``) inside the horizontal box ``reach = (lo [2], hi [2])`` m,
+    and its origin."""
+    lo = np.clip(np.floor((np.asarray(reach[0]) - grid.origin[:2]) / grid.unit).astype(int), 0, volume.shape[:2])
+    hi = np.clip(np.ceil((np.asarray(reach[1]) - grid.origin[:2]) / grid.unit).astype(int), 0, volume.shape[:2])
+    origin = np.array([grid.origin[0] + lo[0] * grid.unit, grid.origin[1] + lo[1] * grid.unit, grid.origin[2]])
+    return volume[lo[0]:hi[0], lo[1]:hi[1]], origin
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:

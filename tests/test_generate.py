@@ -10,7 +10,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from hoi_controller.cli_generate import app
+from hoi_controller.cli_generate import app, run_generate
 from mob_builder.corpora.amass import AmassAdapter
 from mob_builder.grid import VoxelGrid
 from mob_builder.scene import StaticScene
@@ -67,29 +67,33 @@ def test_hoi_generate_sits_in_a_samp_scene_writing_npz_mp4_png(tiny_checkpoint, 
     assert plot.stat().st_size > 10_000
 
 
-def test_hoi_generate_through_the_revolving_door_preset(tiny_checkpoint, tmp_path):
+@pytest.fixture(scope="module")
+def door():
+    from mob_builder.scene import load_scene_source
+
+    return load_scene_source("revolving-door")
+
+
+def test_hoi_generate_through_the_revolving_door_preset(tiny_checkpoint, door, tmp_path):
+    """What ``hoi-generate --scene revolving-door ...`` does (in-process, the preset built once per module)."""
     out, video, plot = tmp_path / "door.npz", tmp_path / "door.mp4", tmp_path / "door.png"
-    result = CliRunner().invoke(app, [
-        "--checkpoint", str(tiny_checkpoint), "--scene", "revolving-door", "--start", "0,-2.5,90",
-        "--waypoints", "0,-1;0,2.5", "--seconds", "0.2", "--out", str(out), "--video", str(video), "--plot", str(plot),
-        "--video-size", "160x120", "--no-progress", "--device", "cpu"])
-    assert result.exit_code == 0, result.output
+    summary = run_generate(tiny_checkpoint, door, out, start="0,-2.5,90", waypoints="0,-1;0,2.5", seconds=0.1,
+                           video=video, plot=plot, video_size="160x120", device="cpu", progress=False)
+    assert "video ->" in summary
     (back,) = AmassAdapter().read(out, tmp_path)
     with np.load(out) as data:
-        np.testing.assert_allclose(back.poses.reshape(7, 156), data["poses"], atol=1e-5)
+        np.testing.assert_allclose(back.poses.reshape(4, 156), data["poses"], atol=1e-5)
     frames = video_frames(video)
-    assert len(frames) == 7 and frames[0].shape == (120, 160, 3)
+    assert len(frames) == 4 and frames[0].shape == (120, 160, 3)
     assert plot.stat().st_size > 10_000
 
 
-def test_each_step_sees_the_revolving_door_posed_at_its_time(tiny_checkpoint):
+def test_each_step_sees_the_revolving_door_posed_at_its_time(tiny_checkpoint, door):
     from hoi_controller.policy import load_policy
     from hoi_controller.rollout import RolloutEngine, standing_start
     from mob_builder.canonical.features import frame_heading, frame_root
     from mob_builder.canonical.occupancy import canonical_occupancy
-    from mob_builder.scene import load_scene_source
 
-    door = load_scene_source("revolving-door")
     engine = RolloutEngine(load_policy(tiny_checkpoint), noise_scale=0.0)
     engine.add_agents(standing_start([[0.3, -1.9, 0.0], [-1.0, 1.2, 0.0]], [math.pi / 2, 0.0]), door)
     seen = []
