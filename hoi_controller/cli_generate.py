@@ -126,17 +126,19 @@ def agent_path(out: Path, agent: int, agents: int) -> Path:
 @app.command()
 def generate(
     checkpoint: Annotated[Path, typer.Option(help="Training checkpoint (hoi-train's checkpoints/step-*.pt).")],
-    scene: Annotated[str, typer.Option(help="Scene: a saved scene .npz (or any source mob_builder.scene reads).")],
+    scene: Annotated[str, typer.Option(help="Scene: a saved scene .npz, a mesh, a point cloud, a YAML scene or a "
+                                            "preset name (revolving-door, sliding-obstacle).")],
     out: Annotated[Path, typer.Option(help="Output motion .npz (one per agent: _agentK added when --agents > 1).")],
-    start: Annotated[str, typer.Option(help="X,Y[,HEADING_DEG] standing on the floor; amass:PATH[@FRAME]; "
-                                            "mob:STORE::SEQUENCE_ID[@FRAME].")] = "0,0,0",
+    start: Annotated[str, typer.Option(help="X,Y or X,Y,HEADING_DEG standing on the floor; amass:PATH or "
+                                            "amass:PATH@FRAME; mob:STORE::SEQUENCE_ID or mob:STORE::SEQUENCE_ID@FRAME "
+                                            "(FRAME at 30 FPS).")] = "0,0,0",
     goal: Annotated[Optional[list[str]], typer.Option(help="Goal joint target X,Y,Z (root) or JOINT=X,Y,Z "
                                                            "(root, left_wrist, right_wrist, left_foot, right_foot); "
                                                            "repeat for several joints.")] = None,
     waypoints: Annotated[Optional[str], typer.Option(help="Floor points X,Y;X,Y;... walked in order.")] = None,
     sit: Annotated[Optional[str], typer.Option(help="Sit on this SAMP object (a .yaml, or a name in --objects).")] = None,
     objects: Annotated[Optional[Path], typer.Option(help="Folder of SAMP object YAMLs for --sit.")] = None,
-    sit_at: Annotated[str, typer.Option(help="Where the --sit object stands: X,Y[,YAW_DEG].")] = "0,0,0",
+    sit_at: Annotated[str, typer.Option(help="Where the --sit object stands: X,Y or X,Y,YAW_DEG.")] = "0,0,0",
     seconds: Annotated[float, typer.Option(help="Seconds to generate.")] = 10.0,
     radius: Annotated[float, typer.Option(help="Goal radius (m): reached within it.")] = 0.2,
     agents: Annotated[int, typer.Option(help="Agents rolled out together (different noise).")] = 1,
@@ -150,9 +152,19 @@ def generate(
     device: Annotated[str, typer.Option(help="cpu, cuda or auto.")] = "auto",
     progress: Annotated[bool, typer.Option(help="Progress bars.")] = True,
 ) -> None:
-    """Generate motion with a trained controller (see the module docstring)."""
+    """Generate motion with a trained controller: npz per agent, optional mp4 and PNG.
+
+    Exit codes: 0 success; 1 the video could not be made (no EGL/renderer; the motion is written); 2 bad input (an option, a start inside solid, a goal outside the
+    scene, a NaN, an unknown object, a file that is not a checkpoint), named in one message.
+    """
+    options = dict(locals())
+    from hoi_controller.video import VideoError
+
     try:
-        summary = run_generate(**locals())
+        summary = run_generate(**options)
+    except VideoError as exc:  # the motion was written; the machine cannot render
+        typer.echo(f"hoi-generate: {exc}", err=True)
+        raise typer.Exit(1) from None
     except MobError as exc:
         typer.echo(f"hoi-generate: {exc}", err=True)
         raise typer.Exit(2) from None

@@ -73,6 +73,11 @@ _TORSO = {"spine1", "spine2", "spine3", "neck", "left_hip", "right_hip"}
 BONE_RADII = tuple(0.11 if n in _TORSO else 0.08 if n == "head" else 0.06 for n in BODY_JOINT_NAMES)
 
 
+#: Agents per canonical-occupancy chunk: each holds ``(25 m + 1)^3`` int64 lookups (132k at 4 cm,
+#: 1 MB) per agent; on a GPU larger chunks mean fewer kernel launches per step.
+OCCUPANCY_CHUNK = {"cpu": 32, "cuda": 512}
+
+
 class RolloutError(MobError, ValueError):
     """A rollout call that cannot be done (unknown ids, bad goal or start, start inside solid...)."""
 
@@ -470,13 +475,14 @@ class RolloutEngine:
         """Canonical occupancy ``[n, 15625]`` of agents in frames ``frame [n, 4]`` (one call per scene unit)."""
         units = volumes.units[volume_index]
         distinct = torch.unique(units)
+        chunk = OCCUPANCY_CHUNK.get(self.device.type, 32)
         if distinct.numel() == 1:
-            return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame))
+            return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame), chunk=chunk)
         out = torch.zeros(frame.shape[0], 25**3, dtype=torch.bool, device=self.device)
         for unit in distinct:
             rows = (units == unit).nonzero().flatten()
             out[rows] = canonical_occupancy(volumes, volume_index[rows], frame_root(frame[rows]),
-                                            frame_heading(frame[rows]))
+                                            frame_heading(frame[rows]), chunk=chunk)
         return out
 
     def _predict(self, x, h, frame, goal_world, goal_mask, occupancy, volumes, volume_index) -> torch.Tensor:
