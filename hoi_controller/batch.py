@@ -134,7 +134,8 @@ def gather_examples(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np
     volumes, volume_index = _batch_volumes(shards, keys, sequence)
     layout = {name: ((size, steps) + WINDOW_ARRAYS[name][0], WINDOW_ARRAYS[name][1]) for name in STEP_ARRAYS}
     layout.update(goal_world=((size, GOAL_PARTS, 3), np.float32), goal_mask=((size, GOAL_PARTS), bool),
-                  goal_offset=((size,), np.int64), goal_frame_index=((size,), np.int32))
+                  goal_offset=((size,), np.int64), goal_frame_index=((size,), np.int32),
+                  foot_rest=((size, 4), np.float32), soft_contacts=((size,), bool))
     layout.update({name: ((size,), np.int64) for name in ("store", "shard", "sequence", "window", "volume_index")})
     layout.update(mirrored=((size,), bool), volume_bits=((sum(v[1] for v in volumes),), np.uint8),
                   volume_offsets=((len(volumes),), np.int64), volume_shapes=((len(volumes), 3), np.int64),
@@ -148,6 +149,8 @@ def gather_examples(shards: Mapping[int, tuple[ShardIndex, ShardData]], keys: np
         out["goal_frame_index"][a:b] = data.windows["frame_index"][goal[a:b]]
         out["mirrored"][a:b] = data.windows["mirrored"][start[a:b]]
         out["store"][a:b], out["shard"][a:b] = index.ref.store, index.ref.shard
+        out["foot_rest"][a:b] = data.volumes["foot_rest_height"][sequence[a:b]]
+        out["soft_contacts"][a:b] = index.soft_contacts
     out["sequence"][:], out["window"][:], out["volume_index"][:] = sequence, start, volume_index
     out["goal_offset"][:], out["goal_mask"][:] = goal_offset, goal_mask
     offset = 0

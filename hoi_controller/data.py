@@ -19,6 +19,8 @@ key                   shape           meaning
 ``goal_mask``         [B, 5]          True where that goal part is given, False where masked, bool
 ``goal_offset``       [B]             steps from the example's last step to the goal step, int64
 ``goal_frame_index``  [B]             30 FPS frame of the goal step, int32
+``foot_rest``         [B, 4]          rest heights (m) of the foot joints (the zero of foot contacts), float32
+``soft_contacts``     [B]             the store's windows use the soft contact rule, bool
 ``store``             [B]             index of the store in ``stores``, int64
 ``shard``             [B]             index of the shard in its store's ``mob_index``, int64
 ``sequence``          [B]             row of the sequence in its shard's ``sequence/*``, int64

@@ -32,6 +32,7 @@ The last good checkpoint is kept either way.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import pickle
@@ -58,10 +59,12 @@ from mob_builder.canonical.features import (
     advance,
     check_layout_version,
     frame_heading,
+    frame_root,
     goal_targets,
     reframe_state,
+    state_joints,
 )
-from mob_builder.canonical.occupancy import canonical_occupancy, unpack_occupancy
+from mob_builder.canonical.occupancy import canonical_occupancy, height_dropout, unpack_occupancy
 from mob_builder.errors import MobError, StoreError
 
 CHECKPOINT_VERSION = 2  # 2: numpy's RNG state as a tensor and plain values (1 held a numpy array)
@@ -160,11 +163,88 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return out
 
 
-class Rollout(torch.nn.Module):
-    """The controller rolled out over one batch; its ``forward`` returns the loss terms.
+@dataclass
+class RolloutState:
+    """Where one batch's ``K``-step rollout stands: the inputs of its next step and who is self-fed.
 
-    A module of its own so that DistributedDataParallel wraps the whole rollout (gradients are
-    synchronised across ranks once per iteration, whatever the controller is called inside).
+    ``x [B, 269]``, ``h [B, 37]``, ``frame [B, 4]``, ``occupancy [B, 15625]`` bool: the inputs of
+    step ``step`` (0 .. K - 1); ``own [B]`` bool: rows whose inputs came from their own
+    predictions; ``chosen [B]`` bool: rows drawn to be self-fed for the whole rollout
+    (``train.sampling_draw="rollout"``); ``occupancy_mask [B]``: occupancy given (fixed for the
+    rollout); ``fed_back``: ``own`` of each step run so far (step 0: all False).
+    """
+
+    batch: dict
+    config: Config
+    sampling: float
+    generator: torch.Generator
+    x: torch.Tensor
+    h: torch.Tensor
+    frame: torch.Tensor
+    occupancy: torch.Tensor
+    own: torch.Tensor
+    chosen: torch.Tensor
+    occupancy_mask: torch.Tensor
+    step: int = 0
+    fed_back: list = dataclasses.field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        """K, the rollout's length."""
+        return self.batch["x"].shape[1] - 1
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.steps
+
+    def draw(self) -> torch.Tensor:
+        """``[B]`` uniform draws from the run's generator, on the batch's device."""
+        b, device = self.x.shape[0], self.x.device
+        return torch.rand(b, generator=self.generator, device=self.generator.device).to(device)
+
+
+def occupancy_input(batch: dict, k: int, frame: torch.Tensor, own: torch.Tensor, config: Config) -> torch.Tensor:
+    """``[B, 15625]`` bool canonical occupancy of step ``k`` seen from ``frame [B, 4]``, where rows
+    ``own [B]`` stand at their predicted frames and the others at the ground truth's.
+
+    Under the ``intersect`` rule the ground-truth rows take the stored windows' grids (made with
+    that rule) and only the rows ``own`` are sampled from the scene; under another
+    ``model.occupancy_rule`` every row is sampled with it (the same call inference makes)."""
+    rule = config.model.occupancy_rule
+    volumes, volume_index = batch["volumes"], batch["volume_index"]
+    if rule != "intersect":
+        return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame), rule=rule)
+    occupancy = unpack_occupancy(batch["occupancy"][:, k])
+    if own.any():
+        rows = own.nonzero(as_tuple=True)[0]
+        occupancy[rows] = canonical_occupancy(volumes, volume_index[rows], frame_root(frame[rows]),
+                                              frame_heading(frame[rows]), rule=rule)
+    return occupancy
+
+
+def start_rollout(batch: dict, config: Config, sampling: float, generator: torch.Generator) -> RolloutState:
+    """The rollout of ``batch`` before its first step; ``sampling`` is the scheduled-sampling
+    probability of this iteration. Draws (in order): occupancy masks, then the self-fed rows."""
+    x_all = batch["x"]
+    b, device = x_all.shape[0], x_all.device
+    state = RolloutState(batch, config, sampling, generator, x_all[:, 0], batch["h"][:, 0], batch["frame"][:, 0],
+                         torch.zeros(0, dtype=torch.bool), torch.zeros(b, dtype=torch.bool, device=device),
+                         torch.zeros(b, dtype=torch.bool, device=device), torch.ones(b, dtype=torch.bool, device=device))
+    state.occupancy = occupancy_input(batch, 0, state.frame, state.own, config)
+    state.occupancy_mask = state.draw() >= config.train.occupancy_mask_prob  # True = given, fixed for the run
+    if config.train.sampling_draw == "rollout":
+        state.chosen = state.draw() < sampling
+    return state
+
+
+class Rollout(torch.nn.Module):
+    """The controller rolled out over one batch; ``forward(state, steps)`` runs the next ``steps``
+    steps of a :class:`RolloutState` and returns their loss terms averaged over them.
+
+    A module of its own so that DistributedDataParallel wraps what lies between two backward
+    passes (gradients are synchronised once per update, whatever the controller is called inside):
+    the whole rollout (``steps = K``, one update per batch) or one step of it (``steps = 1``,
+    ``train.update_every_rollout_step``).
     """
 
     def __init__(self, controller: Controller, config: Config) -> None:
@@ -172,57 +252,100 @@ class Rollout(torch.nn.Module):
         self.controller = controller
         self.config = config
 
-    def forward(self, batch: dict, sampling: float, generator: torch.Generator) -> dict[str, torch.Tensor]:
-        return rollout_losses(self.controller, batch, self.config, sampling, generator)
+    def forward(self, state: RolloutState, steps: int) -> dict[str, torch.Tensor]:
+        totals: dict[str, torch.Tensor] = {}
+        for _ in range(steps):
+            for key, value in rollout_step(self.controller, state).items():
+                totals[key] = totals.get(key, 0.0) + value / steps
+        return totals
+
+
+def rollout_step(core: Controller, state: RolloutState) -> dict[str, torch.Tensor]:
+    """Loss terms of the state's next step; the state then holds the inputs of the step after it.
+
+    After the prediction, every row is advanced with :func:`advance` (heading integrated from
+    the predicted angular velocity, foot contacts recomputed from the predicted heights with the
+    windows' rule); the self-fed rows (``state.chosen``, or a fresh draw per step with
+    ``train.sampling_draw="step"``) continue from it, with their canonical occupancy re-sampled
+    at the predicted pose, the others from the ground truth. Predictions fed back are detached.
+    """
+    batch, config, k = state.batch, state.config, state.step
+    if state.done:
+        raise ValueError(f"the rollout has run all its {state.steps} steps")
+    norm = core.normalizer
+    frames, volumes, volume_index = batch["frame"], batch["volumes"], batch["volume_index"]
+    x, h, frame, own = state.x, state.h, state.frame, state.own
+    b = x.shape[0]
+    goal = goal_targets(batch["goal_world"], frame)  # [B, 15] canonical of this step
+    target = batch["y"][:, k]
+    if own.any():  # targets of rolled-out rows: the ground-truth next state seen from their frame
+        nxt = TARGET_LAYOUT["next_state"]
+        moved = target.clone()
+        moved[:, nxt] = reframe_state(target[:, nxt], frames[:, k], frame)
+        target = torch.where(own[:, None], moved, target)
+    occupancy = state.occupancy
+    if config.train.occupancy_height_dropout:
+        occupancy = height_dropout(occupancy, state_joints(x), state.draw())
+    generator = state.generator
+    noise = torch.randn((b, core.config.noise_dim), generator=generator, device=generator.device).to(x.device)
+    prediction = core.predict(norm.normalise("x", x), norm.normalise("h", h), goal, batch["goal_mask"],
+                               occupancy, state.occupancy_mask, noise=noise, frame=frame, volumes=volumes,
+                               volume_index=volume_index)
+    terms = controller_loss(prediction.y, norm.normalise("y", target), frame, volumes, volume_index,
+                            state.occupancy_mask, norm, config.loss, prediction.field)
+    state.fed_back.append(own)
+    state.step = k + 1
+    if state.done:
+        return terms
+    with torch.no_grad():
+        step = advance(x, norm.denormalise("y", prediction.y.detach()), frame, foot_rest=batch["foot_rest"],
+                       soft_contacts=batch["soft_contacts"])
+        use = state.chosen if config.train.sampling_draw == "rollout" else state.draw() < state.sampling
+        state.x = torch.where(use[:, None], step["x"], batch["x"][:, k + 1])
+        state.h = torch.where(use[:, None], step["h"], batch["h"][:, k + 1])
+        state.frame = torch.where(use[:, None], step["frame"], frames[:, k + 1])  # origin = the predicted root
+        state.occupancy, state.own = occupancy_input(batch, k + 1, state.frame, use, config), use
+    return terms
 
 
 def rollout_losses(core: Controller, batch: dict, config: Config, sampling: float,
                    generator: torch.Generator) -> dict[str, torch.Tensor]:
-    """Losses of one batch, averaged over the ``K`` rollout steps (see the module docstring)."""
-    norm = core.normalizer
-    x_all, h_all, y_all, frames = batch["x"], batch["h"], batch["y"], batch["frame"]
-    device = x_all.device
-    steps = x_all.shape[1] - 1
-    b = x_all.shape[0]
-    volumes, volume_index = batch["volumes"], batch["volume_index"]
-    draw = lambda: torch.rand(b, generator=generator, device=generator.device).to(device)  # noqa: E731
-    occupancy_mask = draw() >= config.train.occupancy_mask_prob  # True = given, fixed for the run
-    x, h, frame = x_all[:, 0], h_all[:, 0], frames[:, 0]
-    occupancy = unpack_occupancy(batch["occupancy"][:, 0])
-    own = torch.zeros(b, dtype=torch.bool, device=device)  # rows continuing from their own predictions
+    """Losses of one batch's whole rollout, averaged over its ``K`` steps (no update in between)."""
+    state = start_rollout(batch, config, sampling, generator)
+    return Rollout(core, config)(state, state.steps)
+
+
+def train_iteration(runner: torch.nn.Module, model: Controller, optimizer: torch.optim.Optimizer, batch: dict,
+                    config: Config, sampling: float, generator: torch.Generator,
+                    autocast=contextlib.nullcontext(), check=None) -> dict[str, float]:
+    """One iteration on ``batch``: its ``K``-step rollout and the optimiser updates.
+
+    ``train.update_every_rollout_step`` (the authors' rule): ``zero_grad / backward / step`` after
+    each step, ``K`` updates, a step running on the weights the previous update left; otherwise
+    one update on the loss averaged over the ``K`` steps. ``runner`` is the :class:`Rollout`
+    (DDP-wrapped or not) of ``model``; ``check(terms)`` may raise before an update (non-finite
+    loss). Returns every loss term averaged over the ``K`` steps, ``grad_norm`` (before clipping,
+    mean over the updates) and ``updates``.
+    """
+    t = config.train
+    state = start_rollout(batch, config, sampling, generator)
+    chunks = [1] * state.steps if t.update_every_rollout_step else [state.steps]
     totals: dict[str, torch.Tensor] = {}
-    for k in range(steps):
-        goal = goal_targets(batch["goal_world"], frame)  # [B, 15] canonical of this step
-        target = y_all[:, k]
-        if own.any():  # targets of rolled-out rows: the ground-truth next state seen from their frame
-            nxt = TARGET_LAYOUT["next_state"]
-            moved = target.clone()
-            moved[:, nxt] = reframe_state(target[:, nxt], frames[:, k], frame)
-            target = torch.where(own[:, None], moved, target)
-        noise = torch.randn((b, core.config.noise_dim), generator=generator, device=generator.device).to(device)
-        prediction = core.predict(norm.normalise("x", x), norm.normalise("h", h), goal, batch["goal_mask"],
-                                   occupancy, occupancy_mask, noise=noise, frame=frame, volumes=volumes,
-                                   volume_index=volume_index)
-        terms = controller_loss(prediction.y, norm.normalise("y", target), frame, volumes, volume_index,
-                                occupancy_mask, norm, config.loss, prediction.field)
+    norms = []
+    for size in chunks:
+        with autocast:
+            terms = runner(state, size)
+        if check is not None:
+            check(terms)
+        optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        norms.append(torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip if t.grad_clip > 0 else math.inf))
+        optimizer.step()
         for key, value in terms.items():
-            totals[key] = totals.get(key, 0.0) + value / steps
-        if k + 1 == steps:
-            break
-        with torch.no_grad():
-            step = advance(x, norm.denormalise("y", prediction.y.detach()), frame)
-            use = draw() < sampling
-            fresh = unpack_occupancy(batch["occupancy"][:, k + 1])
-            if use.any():
-                rows = use.nonzero(as_tuple=True)[0]
-                resampled = canonical_occupancy(volumes, volume_index[rows], step["root"][rows],
-                                                 frame_heading(step["frame"][rows]))
-                fresh[rows] = resampled
-            x = torch.where(use[:, None], step["x"], x_all[:, k + 1])
-            h = torch.where(use[:, None], step["h"], h_all[:, k + 1])
-            frame = torch.where(use[:, None], step["frame"], frames[:, k + 1])
-            occupancy, own = fresh, use
-    return totals
+            totals[key] = totals.get(key, 0.0) + value.detach() * (size / state.steps)
+    record = {key: float(value) for key, value in totals.items()}
+    record.update(grad_norm=float(torch.stack(norms).mean()), updates=len(chunks))
+    return record
 
 
 # --- checkpoints ------------------------------------------------------------------------------
@@ -433,7 +556,7 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
             raise TrainingInputError(f"--resume: no checkpoint in {out / 'checkpoints'}")
         payload = load_checkpoint(path)
         try:
-            saved = Config.from_dict(payload["config"])
+            saved = Config.from_dict(payload["config"], saved=True)
         except MobError as exc:
             raise TrainingInputError(f"{path}: its config does not read: {exc}") from None
         config, changed = resume_config(saved, config, path)
@@ -521,10 +644,10 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
                 raise TrainingError(f"{exc}{hint}{kept()}") from exc
             sampling = t.sampling_probability(step)
             model.train()
-            with autocast:
-                terms = runner(batch, sampling, generator)
-            loss = terms["total"]
-            if not torch.isfinite(loss):
+
+            def check(terms: dict[str, torch.Tensor]) -> None:
+                if torch.isfinite(terms["total"]):
+                    return
                 where = describe_batch(batch, options.stores, dataset)
                 bad = ", ".join(k for k, v in terms.items() if not torch.isfinite(v))
                 inputs = non_finite_inputs(batch)
@@ -532,15 +655,12 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
                         "its inputs are finite, so the model or the loss diverged (a lower train.lr may help)")
                 raise TrainingError(f"non-finite loss at iteration {step + 1} ({bad}); {said}; "
                                     f"{batch['x'].shape[0]} examples from {where}{kept()}")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip if t.grad_clip > 0 else math.inf)
-            optimizer.step()
+
+            record = train_iteration(runner, model, optimizer, batch, config, sampling, generator, autocast, check)
             scheduler.step()
             step += 1
             seen += batch["x"].shape[0]
-            record = {k: float(v.detach()) for k, v in terms.items()}
-            record.update(step=step, lr=optimizer.param_groups[0]["lr"], grad_norm=float(grad_norm), sampling=sampling)
+            record.update(step=step, lr=optimizer.param_groups[0]["lr"], sampling=sampling)
             history.append(record)
             bar.update(1)
             if step % t.log_every == 0 or step == stop:

@@ -274,3 +274,104 @@ def test_advancing_with_ground_truth_targets_reproduces_the_next_window(syntheti
     # the goal joints of a later step, seen from the advanced frame, match the stored future positions
     future = goal_targets(torch.as_tensor(w["goal_world"][run][2:], dtype=torch.float64), out["frame"][:-1])
     np.testing.assert_allclose(future.numpy(), y[:-2, TARGET_LAYOUT["future_positions"]].numpy(), atol=1e-4)
+
+
+# ---- the rollout step's rules (issue 13): heading integration, contacts fed back, occupancy rules --
+
+@pytest.fixture(scope="module")
+def synthetic_windows(synthetic_record):
+    return windows_of(synthetic_record[0])
+
+
+def test_ground_truth_rollouts_integrate_the_heading_and_recompute_the_windows_contacts(synthetic_record,
+                                                                                        synthetic_windows):
+    """Chained over each whole run as a rollout chains it (the frame carried from step to step),
+    advancing with ground-truth targets integrates the heading from the angular velocity to the
+    ground-truth heading within 1e-5 rad, and recomputes the windows' foot contacts exactly from
+    the targets' foot heights (the targets' own contact values are overwritten with 0.5 first)."""
+    from mob_builder.canonical.features import advance, frame_heading
+
+    record, _ = synthetic_record
+    w = synthetic_windows
+    rest = torch.as_tensor(record.info["foot_rest_height"], dtype=torch.float64)
+    contacts = STATE_LAYOUT["foot_contacts"]
+    for _, start, length in w["runs"]:
+        x, y, frame = (torch.as_tensor(w[k][start:start + length], dtype=torch.float64) for k in ("x", "y", "frame"))
+        y[:, TARGET_LAYOUT["next_state"].start + contacts.start: TARGET_LAYOUT["next_state"].start + contacts.stop] = 0.5
+        current = frame[0]
+        for n in range(length - 1):
+            out = advance(x[n], y[n], current, foot_rest=rest)
+            error = torch.remainder(frame_heading(out["frame"]) - frame_heading(frame[n + 1]) + np.pi, 2 * np.pi) - np.pi
+            assert abs(float(error)) < 1e-5, (n, float(error))
+            assert torch.equal(out["x"][contacts], x[n + 1, contacts]), n
+            current = out["frame"]
+        assert length > 10 and 0 < x[:, contacts].mean() < 1  # long runs, both contact values met
+
+
+def test_the_heading_follows_the_predicted_angular_velocity_not_the_joints(synthetic_windows):
+    from mob_builder.canonical.features import advance, frame_heading
+
+    w = synthetic_windows
+    x, y, frame = (torch.as_tensor(w[k][:8], dtype=torch.float64) for k in ("x", "y", "frame"))
+    turned = y.clone()
+    turned[:, TARGET_LAYOUT["next_state"].start + STATE_LAYOUT["root_angular_velocity"].start] += 0.5  # rad/s
+    integrated = frame_heading(advance(x, turned, frame)["frame"]) - frame_heading(advance(x, y, frame)["frame"])
+    np.testing.assert_allclose(integrated.numpy(), 0.05, atol=1e-9)  # 0.5 rad/s for 0.1 s
+    by_joints = frame_heading(advance(x, turned, frame, heading="joints")["frame"])
+    np.testing.assert_allclose(by_joints.numpy(), frame_heading(advance(x, y, frame)["frame"]).numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="heading must be one of"):
+        advance(x, y, frame, heading="nearest")
+
+
+def coarse_reference(volume: np.ndarray, origin, root, heading: float) -> np.ndarray:
+    """The authors' lookup written out: the 4 cm volume coarsened 2x (a coarse voxel solid only where
+    its 8 fine voxels all are), one lookup per cell centre of a 25^3 grid of 8 cm shifted 6 cells
+    forward, outside = solid."""
+    x, y, z = (n // 2 for n in volume.shape)
+    coarse = volume.reshape(x, 2, y, 2, z, 2).all(axis=(1, 3, 5))
+    ticks = (np.arange(25) - 12) * 0.08
+    cx, cy, cz = np.meshgrid(ticks, ticks + 6 * 0.08, ticks, indexing="ij")
+    c, s = np.cos(heading - np.pi / 2), np.sin(heading - np.pi / 2)
+    world = np.stack([c * cx - s * cy, s * cx + c * cy, cz], -1).reshape(-1, 3) + root
+    index = np.floor((world - origin) / 0.08).astype(int)
+    inside = ((index >= 0) & (index < coarse.shape)).all(-1)
+    out = np.ones(len(index), bool)
+    out[inside] = coarse[tuple(index[inside].T)]
+    return out
+
+
+def test_centre_rule_is_the_authors_cell_centre_lookup_in_an_8cm_scene():
+    rng = np.random.default_rng(5)
+    volume = np.zeros((60, 64, 50), bool)  # 4 cm: 2.4 x 2.56 x 2 m
+    for _ in range(40):  # solid boxes of random sizes
+        lo = rng.integers(0, [55, 59, 45])
+        volume[tuple(slice(a, a + rng.integers(1, 9)) for a in lo)] = True
+    origin = np.array([-1.2, -1.3, -0.04])
+    packed = SceneVolumes.from_dense([volume], [origin], [0.04])
+    roots = np.array([[0.1, -0.2, 0.9], [-0.3, 0.25, 0.85], [0.0, 0.0, 1.0]])
+    headings = np.array([0.3, 2.2, -1.9])
+    ours = canonical_occupancy(packed, torch.zeros(3, dtype=torch.int64), torch.tensor(roots), torch.tensor(headings),
+                               rule="centre")
+    for row in range(3):
+        reference = coarse_reference(volume, origin, roots[row], headings[row])
+        assert 0.05 < reference.mean() < 0.95
+        assert torch.equal(ours[row], torch.as_tensor(reference)), (row, (ours[row].numpy() != reference).sum())
+    intersect = canonical_occupancy(packed, torch.zeros(3, dtype=torch.int64), torch.tensor(roots),
+                                    torch.tensor(headings))
+    assert not torch.equal(intersect, ours)
+    with pytest.raises(ValueError, match="occupancy rule must be one of"):
+        canonical_occupancy(packed, torch.zeros(1, dtype=torch.int64), torch.zeros(1, 3), torch.zeros(1), rule="any")
+
+
+def test_height_dropout_clears_the_cells_above_a_height_between_the_higher_foot_and_the_top_joint():
+    from mob_builder.canonical.occupancy import height_dropout
+
+    joints = torch.zeros(2, 22, 3)
+    joints[:, :, 2] = torch.linspace(0.2, 1.5, 22)  # joint heights; the top joint at 1.5 m
+    joints[:, 0, 2] = 0.9  # root
+    joints[:, 10, 2], joints[:, 11, 2] = 0.1, 0.3  # left / right foot: the higher at 0.3 m
+    occupancy = torch.ones(2, CELLS**3, dtype=torch.bool)
+    out = height_dropout(occupancy, joints, torch.tensor([0.0, 0.5]))
+    cell_z = 0.9 + (torch.arange(CELLS**3) % 25 - 12) * 0.08  # k is the fastest index
+    for row, bound in enumerate((0.3, 0.3 + 0.5 * 1.2)):
+        assert torch.equal(out[row], cell_z <= bound + 1e-6), row

@@ -21,6 +21,7 @@ from hoi_controller.train import (
     make_scheduler,
     train,
 )
+from mob_builder.canonical.features import STATE_LAYOUT, TARGET_LAYOUT
 
 
 def tiny(*extra: str):
@@ -201,3 +202,148 @@ def test_two_process_ddp_training_under_torchrun(demo_store, tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.count("trained to iteration 3") == 1
     assert load_checkpoint(latest_checkpoint(out))["step"] == 3
+
+
+# --- the authors' training rules (issue 13) -----------------------------------------------------
+
+def test_authors_rule_updates_at_every_rollout_step_and_old_checkpoints_resume(demo_store, tmp_path):
+    """Under the default (authors') rule an iteration of K = 4 steps is 4 Adam updates; a format-2
+    checkpoint written before the rule existed (its config lacks the new keys) still resumes, as
+    trained: one update per batch, and the new default it is given for the draw is reported."""
+    out = tmp_path / "run"
+    first = run(demo_store, out, 1, "train.checkpoint_every=1")
+    assert first["history"][0]["updates"] == 4
+    path = latest_checkpoint(out)
+    payload = torch.load(path, weights_only=True)
+    assert {state["step"].item() for state in payload["optimizer"]["state"].values()} == {4.0}
+    for key in ("update_every_rollout_step", "sampling_draw", "occupancy_height_dropout"):
+        del payload["config"]["train"][key]
+    del payload["config"]["model"]["occupancy_rule"]
+    torch.save(payload, path)
+    said = []
+    resumed = train(tiny("train.checkpoint_every=1", "train.update_every_rollout_step=false"),
+                    RunOptions(stores=[str(demo_store)], out=out, max_steps=2, resume=True, progress=False,
+                               tensorboard=False), log=said.append)
+    assert resumed["history"][0]["updates"] == 1
+    assert "train.sampling_draw 'step' -> 'rollout'" in said[0] and "update_every" not in said[0], said
+    payload = load_checkpoint(latest_checkpoint(out))
+    assert {state["step"].item() for state in payload["optimizer"]["state"].values()} == {5.0}
+
+
+@pytest.fixture(scope="module")
+def demo_batch(demo_store):
+    """One batch of 16 examples (K = 4) of the demo store and its statistics."""
+    from hoi_controller.data import WindowDataset, load_stats
+
+    dataset = WindowDataset([str(demo_store)], batch_size=16, buffer_size=2048, drop_last=True, seed=3)
+    batch = next(iter(dataset))
+    return {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}, load_stats([str(demo_store)])
+
+
+def tiny_model(stats, *extra: str):
+    from hoi_controller.model import Controller
+
+    config = tiny(*extra)
+    torch.manual_seed(0)
+    return Controller(config.model, stats), config
+
+
+def fed_back_masks(demo_batch, *extra: str) -> torch.Tensor:
+    """``[K, B]``: which rows ran each step of one rollout on their own predictions (p = 0.5)."""
+    from hoi_controller.train import Rollout, start_rollout
+
+    batch, stats = demo_batch
+    model, config = tiny_model(stats, *extra)
+    state = start_rollout(batch, config, 0.5, torch.Generator().manual_seed(4))
+    with torch.no_grad():
+        Rollout(model, config)(state, state.steps)
+    return torch.stack(state.fed_back)
+
+
+def test_a_sample_is_self_fed_at_every_step_of_its_rollout_or_at_none(demo_batch):
+    masks = fed_back_masks(demo_batch)  # default: train.sampling_draw=rollout
+    assert masks.shape == (4, 16) and not masks[0].any()  # step 0 starts from the ground truth
+    assert (masks[1:] == masks[1]).all()  # each row: self-fed at steps 1..3, or never
+    assert 0 < masks[1].sum() < 16
+    per_step = fed_back_masks(demo_batch, "train.sampling_draw=step")
+    assert ((per_step[1:] != per_step[1]).any(0)).any()  # the per-step option redraws
+
+
+def test_fed_back_contacts_are_the_windows_rule_on_the_predicted_foot_heights(demo_batch):
+    """Rows fed their own predictions get foot contacts recomputed from the predicted heights minus
+    the sequence's rest heights: 1 below 5 cm (0.5 below 10 cm where the store's rule is soft), never
+    the network's regressed contact values."""
+    from hoi_controller.train import Rollout, start_rollout
+
+    batch, stats = demo_batch
+    batch = dict(batch, soft_contacts=torch.arange(16) % 2 == 0)
+    model, config = tiny_model(stats)
+    predictions = []
+    predict = model.predict
+    model.predict = lambda *a, **k: predictions.append(predict(*a, **k)) or predictions[-1]
+    state = start_rollout(batch, config, 1.0, torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        Rollout(model, config)(state, 1)
+    y = model.normalizer.denormalise("y", predictions[0].y)[:, TARGET_LAYOUT["next_state"]]
+    joints = y[:, :66].reshape(16, 22, 3)  # root, then joints 1-21
+    height = joints[:, [7, 8, 10, 11], 2] - batch["foot_rest"]  # left/right ankle, left/right foot
+    hard = (height < 0.05).float()
+    soft = torch.where(height < 0.05, 1.0, torch.where(height < 0.10, 0.5, 0.0))
+    expected = torch.where(batch["soft_contacts"][:, None], soft, hard)
+    fed = state.x[:, STATE_LAYOUT["foot_contacts"]]
+    assert state.own.all() and torch.equal(fed, expected)
+    assert 0 < hard.mean() < 1 and (soft == 0.5).any()
+    regressed = y[:, STATE_LAYOUT["foot_contacts"]]
+    assert not torch.isin(regressed, torch.tensor([0.0, 0.5, 1.0])).all()
+
+
+def test_authors_preset_trains_with_centre_occupancy_and_height_dropout(demo_batch):
+    """The ``authors`` preset's rules on tiny dimensions: the occupancy the network sees is the
+    centre rule's, with nothing solid above the highest joint (height dropout); 4 updates."""
+    from hoi_controller.model import Controller
+    from hoi_controller.train import Rollout, make_optimizer, train_iteration
+    from mob_builder.canonical.features import frame_heading, frame_root
+    from mob_builder.canonical.occupancy import canonical_occupancy, cell_centres, unpack_occupancy
+
+    batch, stats = demo_batch
+    config = load_config(None, ["model.d_model=64", "model.heads=2", "model.ff=128", "model.noise_dim=64",
+                                "train.occupancy_mask_prob=0"], preset="authors")
+    assert (config.model.occupancy_rule, config.train.occupancy_height_dropout) == ("centre", True)
+    torch.manual_seed(0)
+    model = Controller(config.model, stats)
+    seen = []
+    predict = model.predict
+    model.predict = lambda *a, **k: seen.append(a[4]) or predict(*a, **k)
+    record = train_iteration(Rollout(model, config), model, make_optimizer(model, config), batch, config, 0.0,
+                             torch.Generator().manual_seed(6))
+    assert record["updates"] == 4 and np.isfinite(record["total"])
+    frame = batch["frame"][:, 0]
+    centre = canonical_occupancy(batch["volumes"], batch["volume_index"], frame_root(frame), frame_heading(frame),
+                                 rule="centre")
+    top = batch["x"][:, 0, STATE_LAYOUT["joint_positions"]].reshape(16, 21, 3)[..., 2].amax(1)
+    cell_z = frame[:, 3:4] + cell_centres()[:, 2]
+    assert not (seen[0] & ~centre).any()  # dropout only clears cells
+    assert not (seen[0] & (cell_z > top[:, None] + 1e-5)).any()
+    assert (centre & (cell_z > top[:, None] + 0.1)).any()  # there was solid up there to clear
+    assert not torch.equal(centre, unpack_occupancy(batch["occupancy"][:, 0]))  # not the stored (intersect) grids
+
+
+def test_readme_table_of_differences_is_current_and_complete():
+    """Every key where the ``paper`` preset (our defaults) differs from the ``authors`` preset has an
+    entry in config.DIFFERENCES, and the README shows the table generated from them."""
+    from pathlib import Path
+
+    from hoi_controller.config import DIFFERENCES, PRESETS, differences_table
+
+    ours, authors = PRESETS["paper"].to_dict(), PRESETS["authors"].to_dict()
+    differ = {f"{s}.{k}" for s in ours for k in ours[s] if ours[s][k] != authors[s][k]}
+    assert differ, "the presets should differ"
+    assert differ <= set(DIFFERENCES), sorted(differ - set(DIFFERENCES))
+    authors_train = PRESETS["authors"].train
+    assert (PRESETS["authors"].loss.other_weight, PRESETS["authors"].loss.field_ratio_weight,
+            PRESETS["authors"].loss.field_speed_weight) == (2.0, 0.2, 10.0)
+    assert (authors_train.optimizer, authors_train.weight_decay) == ("adam", 1e-4)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    begin = readme.index("<!-- differences:begin")
+    body = readme[readme.index("-->", begin) + 3: readme.index("<!-- differences:end -->")].strip()
+    assert body == differences_table(), "README differences table is stale: paste config.differences_table()"

@@ -148,6 +148,7 @@ def test_a_rollout_prepares_its_batch_once(monkeypatch):
         "occupancy": torch.zeros(b, steps + 1, 1954, dtype=torch.uint8),
         "volumes": SceneVolumes.from_dense([free, free], [(-1.2, -1.2, -0.08)] * 2, [0.04, 0.04]),
         "volume_index": torch.arange(b) % 2,
+        "foot_rest": torch.full((b, 4), 0.05), "soft_contacts": torch.zeros(b, dtype=torch.bool),
     }
     terms = rollout_losses(model, batch, config, 1.0, torch.Generator().manual_seed(2))
     assert torch.isfinite(terms["total"]) and terms["field_speed"] > 0

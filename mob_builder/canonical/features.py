@@ -394,21 +394,48 @@ def reframe_state(x: torch.Tensor, frame: torch.Tensor, new_frame: torch.Tensor)
     })
 
 
-def advance(x: torch.Tensor, y: torch.Tensor, frame: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Step ``n -> n + 1`` from a target ``y [..., 284]`` (prediction or ground truth).
+#: values of :func:`advance`'s ``heading``: "integrate" (the predicted root angular velocity
+#: turns the frame, as the authors integrate it) or "joints" (the canonical heading of the
+#: predicted joints, the rule before)
+HEADING_RULES = ("integrate", "joints")
+
+
+def advance(x: torch.Tensor, y: torch.Tensor, frame: torch.Tensor, *, foot_rest: torch.Tensor | None = None,
+            soft_contacts: bool | torch.Tensor = False, heading: str = "integrate") -> dict[str, torch.Tensor]:
+    """Step ``n -> n + 1`` from a target ``y [..., 284]`` (prediction or ground truth): the one
+    integration rule of training rollouts and inference.
 
     ``x [..., 269]`` is the state of step ``n`` and ``frame [..., 4]`` its canonical frame in
-    the world. The next frame is the canonical frame of the predicted joints (as for any pose),
-    and the next state and history are re-expressed in it. Returns ``x`` ``[..., 269]`` and
-    ``h`` ``[..., 37]`` of step ``n + 1``, its ``frame`` ``[..., 4]`` and ``root`` ``[..., 3]``
-    (world pelvis, where canonical occupancy is sampled). Feeding ground-truth targets
-    reproduces the stored windows of the next step (tested).
+    the world. The next frame's origin is the predicted root's floor point; its heading is the
+    current heading plus the predicted root angular velocity times 0.1 s (``heading="integrate"``,
+    the authors' rule) or the canonical heading of the predicted joints (``"joints"``). The next
+    state and history are re-expressed in it. With ``foot_rest`` (``[..., 4]`` or ``[4]`` m, the
+    body's foot-joint rest heights, ``sequence/foot_rest_height``), the next state's foot contacts
+    are recomputed from the predicted foot heights with the windows' rule (:func:`contacts`;
+    ``soft_contacts`` bool or ``[...]`` bool: the store's ``contact_rule`` is "soft"); without it
+    they are the predicted values. Returns ``x`` ``[..., 269]`` and ``h`` ``[..., 37]`` of step
+    ``n + 1``, its ``frame`` ``[..., 4]`` and ``root`` ``[..., 3]`` (world pelvis, where canonical
+    occupancy is sampled). Feeding ground-truth targets reproduces the stored windows of the
+    next step (tested), under either heading rule.
     """
+    if heading not in HEADING_RULES:
+        raise ValueError(f"advance: heading must be one of {', '.join(HEADING_RULES)}, got {heading!r}")
     nxt = TARGET_LAYOUT.split(y)["next_state"]
     joints_next = state_world_joints(nxt, frame)  # [..., 22, 3]
     origin_next, heading_next = frame_of(joints_next)
+    if heading == "integrate":
+        turn = STATE_LAYOUT.split(nxt)["root_angular_velocity"][..., 0] * STEP_SECONDS
+        heading_next = wrap_angle(frame_heading(frame).to(turn.dtype) + turn)
     frame_next = make_frame(origin_next, heading_next, joints_next[..., 0, 2])
     x_next = reframe_state(nxt, frame, frame_next)
+    if foot_rest is not None:
+        heights = joints_next[..., list(FOOT_JOINTS), 2]
+        rest = foot_rest.to(heights.dtype)
+        fed = contacts(heights, rest, soft=True) if soft_contacts is True else contacts(heights, rest)
+        if isinstance(soft_contacts, torch.Tensor):
+            fed = torch.where(soft_contacts[..., None], contacts(heights, rest, soft=True), fed)
+        x_next = x_next.clone()
+        x_next[..., STATE_LAYOUT["foot_contacts"]] = fed.to(x_next.dtype)
     # rotation taking vectors of frame n into frame n + 1
     relative = torch.swapaxes(world_from_canonical(heading_next), -1, -2) @ world_from_canonical(frame_heading(frame))
     p_now = STATE_LAYOUT.split(x)

@@ -41,6 +41,9 @@ FINITE_ARRAYS = ("x", "h", "y", "frame", "goal_world")
 DATA_ARRAYS = tuple(name for name in WINDOW_ARRAYS if name != "split")
 RUN_ARRAYS = ("run_offset", "run_length")
 VOLUME_COLUMNS = ("occ_offset", "occ_nbytes", "occ_shape", "occ_origin", "occ_unit")
+#: sequence columns read with a shard: its volumes' and the foot-joint rest heights (the zero of
+#: foot contacts, which training rollouts recompute from predicted heights)
+SEQUENCE_COLUMNS = VOLUME_COLUMNS + ("foot_rest_height",)
 
 
 class ReaderThreads:
@@ -85,12 +88,14 @@ class ShardRef:
 @dataclass
 class ShardIndex:
     """A shard's examples, index only: ``start [n]`` first window and ``run_end [n]`` last window
-    of the example's run (rows of ``windows/*``, int64); ``arrays`` the opened zarr arrays."""
+    of the example's run (rows of ``windows/*``, int64); ``arrays`` the opened zarr arrays;
+    ``soft_contacts``: the windows' foot contacts follow the soft rule (``contact_rule``)."""
 
     ref: ShardRef
     start: np.ndarray
     run_end: np.ndarray
     arrays: dict[str, zarr.Array]
+    soft_contacts: bool = False
 
     @property
     def count(self) -> int:
@@ -100,7 +105,8 @@ class ShardIndex:
 @dataclass
 class ShardData:
     """A shard's arrays in memory: ``windows`` (:data:`DATA_ARRAYS`, ``[W, ...]``), the packed scene
-    volumes ``bits [M]`` uint8 and the sequence columns locating each volume (:data:`VOLUME_COLUMNS`)."""
+    volumes ``bits [M]`` uint8 and the sequence columns (:data:`SEQUENCE_COLUMNS`: those locating
+    each volume, and the foot rest heights) in ``volumes``."""
 
     windows: dict[str, np.ndarray]
     bits: np.ndarray
@@ -241,7 +247,8 @@ class ShardReader:
         per_run = length[keep] - rollout  # run-starts of each kept run
         first = np.repeat(offset[keep], per_run)
         within = np.arange(per_run.sum()) - np.repeat(np.cumsum(per_run) - per_run, per_run)
-        return ShardIndex(ref, first + within, np.repeat(offset[keep] + length[keep] - 1, per_run), arrays)
+        return ShardIndex(ref, first + within, np.repeat(offset[keep] + length[keep] - 1, per_run), arrays,
+                          attrs.get("contact_rule") == "soft")
 
     def load(self, index: ShardIndex) -> ShardData:
         """Read the shard's window arrays, volume columns and occupancy bits, each with one whole-array read.
@@ -251,15 +258,15 @@ class ShardReader:
         like an unreadable shard instead of the batch's loss turning NaN."""
         ref, where = index.ref, self.where(index.ref)
         bits_name = f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}"
-        names = [f"{SEQUENCE_GROUP}/{c}" for c in VOLUME_COLUMNS] + [bits_name]
+        names = [f"{SEQUENCE_GROUP}/{c}" for c in SEQUENCE_COLUMNS] + [bits_name]
         columns = dict(zip(names, self.threads.map(lambda name: self._stored(ref, name), names)))
         values = _read_all(self.threads, {f"{ref.group}/{n}": index.arrays[n] for n in DATA_ARRAYS} | columns, where, "")
         windows = {n: values[f"{ref.group}/{n}"] for n in DATA_ARRAYS}
-        volumes = {c: values[f"{SEQUENCE_GROUP}/{c}"] for c in VOLUME_COLUMNS}
+        volumes = {c: values[f"{SEQUENCE_GROUP}/{c}"] for c in SEQUENCE_COLUMNS}
         bits = values[bits_name]
         for name in FINITE_ARRAYS:
             check_finite(where, f"{ref.group}/{name}", windows[name])
-        for name in ("occ_origin", "occ_unit"):
+        for name in ("occ_origin", "occ_unit", "foot_rest_height"):
             check_finite(where, f"{SEQUENCE_GROUP}/{name}", volumes[name])
         rows = volumes["occ_offset"].shape[0]
         seq = windows["sequence"]
