@@ -4,20 +4,26 @@ One readable loop (nanoGPT-style): config -> data -> model -> optimiser -> loop 
 
 Each iteration takes a batch of runs of ``K + 1`` steps (``K = train.rollout_steps``, 4) and
 rolls the model out over ``K`` steps with **scheduled sampling**: step 0 starts from the ground
-truth; before each later step, every sample independently continues from the model's own
-prediction with probability ``p`` (rising linearly from 0 to 0.8 over 30 epochs of 500
-iterations, paper) or from the ground truth. A sample that continues from its prediction gets
-its next state and history from :func:`mob_builder.canonical.features.advance`, its canonical occupancy
-re-sampled at the predicted pose from its scene volume (:func:`canonical_occupancy`, the same
-function that made the ground truth), its goal re-expressed in the predicted frame, and its
-target's next state re-expressed in the predicted frame (so the loss pulls the rollout back to
-the ground-truth motion in the world). Predictions fed back are detached.
+truth; each sample is drawn once per iteration (``train.sampling_draw="rollout"``, the authors'
+rule; ``"step"`` redraws before every step) to continue from its own predictions with
+probability ``p`` (rising linearly from 0 to 0.8 over 30 epochs of 500 iterations, paper) or
+from the ground truth. A sample that continues from its prediction gets its next state and
+history from :func:`mob_builder.canonical.features.advance` (heading integrated from the
+predicted root angular velocity, foot contacts recomputed from the predicted foot heights with
+the windows' rule), its canonical occupancy re-sampled at the predicted pose from its scene
+volume (:func:`canonical_occupancy` with ``model.occupancy_rule``, the call inference makes), its
+goal re-expressed in the predicted frame, and its target's next state re-expressed in the
+predicted frame (so the loss pulls the rollout back to the ground-truth motion in the world).
+Predictions fed back are detached. By default (``train.update_every_rollout_step``, the authors'
+rule) each of the ``K`` steps is followed by its own ``zero_grad / backward / step``
+(:func:`train_iteration`); otherwise one update follows on the loss averaged over the steps.
 
 Optimiser Adam (lr 1e-4), cosine annealing with warm restarts (T0 = 10 epochs, Tmult = 2,
-eta_min 1e-6), gradient clipping; bf16 autocast and optional ``torch.compile`` on CUDA;
+eta_min 1e-6, stepped once per iteration), gradient clipping; bf16 autocast and optional ``torch.compile`` on CUDA;
 multi-GPU and multi-node through ``torchrun`` (DDP; the loader splits shards by rank).
 Checkpoints hold model, optimiser, scheduler, loader position, every RNG state, the resolved
-config, the feature-layout version, the normalisation statistics and the code version, so
+config, the feature-layout version, the normalisation statistics, the code version and the
+windows' foot-contact rule (``contact_rule``: ``"hard"``, ``"soft"`` or ``"hard+soft"``), so
 ``--resume`` continues exactly. A resumed run takes the config it is given (``--set`` included)
 and logs what differs from the checkpoint's; only the model section and the keys the loader's
 position and the optimiser's state depend on must match (:func:`resume_config`). Checkpoints
@@ -626,11 +632,15 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "loader": loader.state_dict(),
             "rng": rng_state(generator), "config": config.to_dict(), "feature_layout_version": FEATURE_LAYOUT_VERSION,
             "stats": {k: v.cpu() for k, v in stats.items()}, "code_version": code_version(), "stores": options.stores,
+            "contact_rule": "+".join(sorted(contact_rules)),
         })
         return path
 
     stream = batches(loader)
     step = start
+    # the foot-contact rule(s) of the windows trained on ("hard", "soft" or "hard+soft"): inference
+    # recomputes fed-back contacts with it (features.advance's soft_contacts)
+    contact_rules = set(str(payload.get("contact_rule", "")).split("+")) - {""} if payload else set()
 
     def kept() -> str:
         return f"; last good checkpoint: {checkpoint}" if checkpoint else "; no checkpoint was written yet"
@@ -639,7 +649,9 @@ def train(config: Config, options: RunOptions, log=print) -> dict:
     try:
         while step < stop:
             try:
-                batch = to_device(next(stream), device)
+                loaded = next(stream)
+                contact_rules.update("soft" if soft else "hard" for soft in loaded["soft_contacts"].unique().tolist())
+                batch = to_device(loaded, device)
             except StoreError as exc:  # a shard with unreadable or non-finite windows, named by the loader
                 raise TrainingError(f"{exc}{hint}{kept()}") from exc
             sampling = t.sampling_probability(step)

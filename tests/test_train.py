@@ -228,6 +228,7 @@ def test_authors_rule_updates_at_every_rollout_step_and_old_checkpoints_resume(d
     assert "train.sampling_draw 'step' -> 'rollout'" in said[0] and "update_every" not in said[0], said
     payload = load_checkpoint(latest_checkpoint(out))
     assert {state["step"].item() for state in payload["optimizer"]["state"].values()} == {5.0}
+    assert payload["contact_rule"] == "hard"  # the demo store's windows: what inference recomputes contacts with
 
 
 @pytest.fixture(scope="module")
