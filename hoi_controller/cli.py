@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from hoi_controller.config import ConfigError, load_config
+from hoi_controller.config import PRESETS, ConfigError, load_config
 from mob_builder.errors import MobError
 
 app = typer.Typer(add_completion=False, pretty_exceptions_show_locals=False)
@@ -32,7 +32,7 @@ EXIT_CODES = """Exit status:
 @app.command(epilog=EXIT_CODES)
 def train(
     shards: Annotated[list[str], typer.Option("--shards", help="MOB store(s) with windows (path or fsspec URL); repeat for several.")],
-    config: Annotated[str, typer.Option(help="'paper', 'tiny' or a YAML file (with optional 'preset:' and model/loss/train sections).")] = "paper",
+    config: Annotated[str, typer.Option(help="'paper', 'authors' (the authors' code's rules), 'tiny' or a YAML file (with optional 'preset:' and model/loss/train sections).")] = "paper",
     set_: Annotated[list[str], typer.Option("--set", help="Override a config key: --set train.lr=3e-4 (repeatable).")] = [],  # noqa: B006
     out: Annotated[Path | None, typer.Option(help="Run folder (checkpoints, TensorBoard); default runs/<config>.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue from the latest checkpoint in --out, exactly.")] = False,
@@ -55,7 +55,7 @@ def train(
     from hoi_controller.train import train as run
 
     try:
-        preset, path = (config, None) if config in ("paper", "tiny") else (None, config)
+        preset, path = (config, None) if config in PRESETS else (None, config)
         cfg = load_config(path, set_, preset=preset)
         options = RunOptions(stores=shards, out=out or Path("runs") / Path(config).stem, resume=resume, device=device,
                              max_steps=max_steps, compile=compile, progress=progress, tensorboard=tensorboard,

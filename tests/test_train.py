@@ -348,3 +348,9 @@ def test_readme_table_of_differences_is_current_and_complete():
     begin = readme.index("<!-- differences:begin")
     body = readme[readme.index("-->", begin) + 3: readme.index("<!-- differences:end -->")].strip()
     assert body == differences_table(), "README differences table is stale: paste config.differences_table()"
+
+
+def test_hoi_train_knows_the_authors_preset(demo_store, tmp_path):
+    result = CliRunner().invoke(app, ["--shards", str(demo_store), "--config", "authors", "--out", str(tmp_path),
+                                      "--set", "model.occupancy_rule=nearest"])
+    assert result.exit_code == 2 and "model.occupancy_rule must be one of intersect, centre" in result.output, result.output
