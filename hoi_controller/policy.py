@@ -32,13 +32,17 @@ class PolicyError(MobError, ValueError):
 class Policy:
     """A controller in eval mode on its device, with the config it was trained with.
 
-    ``source``: the path (or name) it was loaded from; ``sha256``: hex digest of that file.
+    ``source``: the path (or name) it was loaded from; ``sha256``: hex digest of that file;
+    ``soft_contacts``: the foot-contact rule of the windows it was trained on was "soft" (the
+    authors' 1 / 0.5 / 0; "hard" or unrecorded: 0 / 1), which inference uses for start states and
+    for the contacts :func:`~mob_builder.canonical.features.advance` recomputes.
     """
 
     controller: Controller
     config: Config
     source: str
     sha256: str
+    soft_contacts: bool = False
 
     @property
     def device(self) -> torch.device:
@@ -88,4 +92,6 @@ def load_policy(source: str | Path, device: str | torch.device = "cpu") -> Polic
         raise PolicyError(f"{path}: cannot move the controller to {device}: {exc}") from None
     for p in controller.parameters():
         p.requires_grad_(False)
-    return Policy(controller=controller, config=config, source=str(path), sha256=file_sha256(path))
+    rules = set(str(payload.get("contact_rule", "") or "").split("+")) - {""}
+    return Policy(controller=controller, config=config, source=str(path), sha256=file_sha256(path),
+                  soft_contacts=rules == {"soft"})

@@ -9,7 +9,8 @@ no Python loop over agents; loops run only over the distinct scenes of the batch
 3. :meth:`Controller.predict <hoi_controller.model.Controller.predict>` with Gaussian noise
    (``noise_scale``; 0 = the mean motion) and field regulation on the scene volumes;
 4. :func:`~mob_builder.canonical.features.advance`: the predicted next state moves the agent
-   (root velocity and heading) and becomes its state and history;
+   (root velocity and heading) and becomes its state and history, its foot contacts recomputed
+   with the body's foot rest heights and the policy's contact rule, as in training;
 5. goals: reached (mean distance of the goal's joints under its radius) -> the next waypoint,
    or hold in place (the agent idles until it is given another goal); time limits.
 
@@ -198,6 +199,7 @@ class RolloutEngine:
             "t": torch.zeros(capacity, dtype=torch.float64, device=d),
             "time_limit": torch.full((capacity,), float("inf"), dtype=torch.float64, device=d),
             "joints": torch.zeros(capacity, 22, 3, dtype=f, device=d),
+            "foot_rest": torch.zeros(capacity, 4, dtype=f, device=d),
             "poses": torch.zeros(capacity, 22, 3, dtype=f, device=d),
             "goal_world": torch.zeros(capacity, 5, 3, dtype=f, device=d),
             "goal_mask": torch.zeros(capacity, 5, dtype=torch.bool, device=d),
@@ -287,7 +289,7 @@ class RolloutEngine:
             raise RolloutError(f"start {bad[:5]} lies inside solid scene {scene.name or '(unnamed)'!r} (or outside "
                                f"its volume): {', '.join(names)} of start {bad[0]} at "
                                f"{np.round(start.joints[bad[0], 0].numpy(), 3).tolist()} m")
-        features = start.features()
+        features = start.features(self.policy.soft_contacts)
         free = (~self._slots["active"]).nonzero().flatten()
         if free.numel() < n:
             capacity = self._slots["active"].shape[0]
@@ -309,6 +311,7 @@ class RolloutEngine:
         s["t"][rows] = 0.0
         s["time_limit"][rows] = float("inf") if time_limit is None else float(time_limit)
         s["joints"][rows] = start.joints.to(self.device, f)
+        s["foot_rest"][rows] = start.foot_rest.to(self.device, f)
         s["poses"][rows] = start.poses.to(self.device, f)
         s["reached"][rows] = False
         s["done"][rows] = False
@@ -476,13 +479,15 @@ class RolloutEngine:
         units = volumes.units[volume_index]
         distinct = torch.unique(units)
         chunk = OCCUPANCY_CHUNK.get(self.device.type, 32)
+        rule = self.controller.config.occupancy_rule  # the rule the policy was trained with
         if distinct.numel() == 1:
-            return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame), chunk=chunk)
+            return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame), chunk=chunk,
+                                       rule=rule)
         out = torch.zeros(frame.shape[0], 25**3, dtype=torch.bool, device=self.device)
         for unit in distinct:
             rows = (units == unit).nonzero().flatten()
             out[rows] = canonical_occupancy(volumes, volume_index[rows], frame_root(frame[rows]),
-                                            frame_heading(frame[rows]), chunk=chunk)
+                                            frame_heading(frame[rows]), chunk=chunk, rule=rule)
         return out
 
     def _predict(self, x, h, frame, goal_world, goal_mask, occupancy, volumes, volume_index) -> torch.Tensor:
@@ -523,7 +528,7 @@ class RolloutEngine:
             timing["occupancy"] = t1 - t0
             timing["network"] = self._timer.total
             timing["field"] = max(t2 - t1 - self._timer.total, 0.0)
-            nxt = advance(x, y, frame)
+            nxt = advance(x, y, frame, foot_rest=s["foot_rest"][run], soft_contacts=self.policy.soft_contacts)
             s["x"][run], s["h"][run], s["frame"][run] = nxt["x"], nxt["h"], nxt["frame"]
             joints = state_world_joints(nxt["x"], nxt["frame"])
             s["joints"][run] = joints

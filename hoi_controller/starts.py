@@ -104,15 +104,15 @@ class AgentStart:
         return AgentStart(points(self.joints), roots(self.poses), points(self.prev_joints), roots(self.prev_poses),
                           points(self.earlier_joints), roots(self.earlier_poses), self.foot_rest)
 
-    def features(self) -> dict[str, torch.Tensor]:
+    def features(self, soft_contacts: bool = False) -> dict[str, torch.Tensor]:
         """``x [N, 269]``, ``h [N, 37]``, ``frame [N, 4]`` (float64) of the start step, from
         :func:`run_features` over the run ``earlier, prev, start, start, start`` (the two
-        repeated steps only feed the targets, which are not used)."""
+        repeated steps only feed the targets, which are not used); contacts by the soft rule if asked."""
         joints = torch.stack([self.earlier_joints, self.prev_joints, self.joints, self.joints, self.joints], dim=1)
         poses = torch.zeros(len(self), 5, NUM_POSE_JOINTS, 3, dtype=torch.float64)
         poses[:, :, :NUM_BODY_JOINTS] = torch.stack([self.earlier_poses, self.prev_poses, self.poses, self.poses,
                                                      self.poses], dim=1)
-        f = run_features(joints, poses, self.foot_rest[:, None, :])
+        f = run_features(joints, poses, self.foot_rest[:, None, :], soft_contacts)
         return {"x": f["x"][:, 0], "h": f["h"][:, 0], "frame": f["frame"][:, 0]}
 
 
