@@ -270,3 +270,22 @@ def test_torch_matrix_to_axis_angle_matches_numpy_at_every_angle():
     got = matrix_to_axis_angle(torch.as_tensor(matrices)).numpy()
     np.testing.assert_allclose(axis_angle_to_matrix(got), matrices, atol=1e-12)
     np.testing.assert_allclose(got[6:], numpy_version(matrices)[6:], atol=1e-9)
+
+
+def test_the_policys_occupancy_rule_reaches_inference(demo_store, tmp_path):
+    from mob_builder.canonical.features import frame_heading, frame_root
+    from mob_builder.canonical.occupancy import canonical_occupancy
+
+    scene = room([PILLAR])
+    seen = {}
+    for rule in ("intersect", "centre"):
+        policy = load_policy(save_policy(tmp_path / f"{rule}.pt", load_stats([str(demo_store)]), occupancy_rule=rule))
+        engine = RolloutEngine(policy, noise_scale=0.0)
+        engine.add_agents(standing_start([0.4, 0.5, 0.0], 0.0), scene)
+        frame = engine.frames
+        engine.step()
+        expected = canonical_occupancy(scene.occupancy_at(0.0), torch.zeros(1, dtype=torch.int64), frame_root(frame),
+                                       frame_heading(frame), rule=rule)
+        assert torch.equal(engine.last_occupancy, expected)
+        seen[rule] = expected
+    assert not torch.equal(seen["intersect"], seen["centre"])  # the rules differ at the pillar's edge
