@@ -268,9 +268,12 @@ class RolloutEngine:
 
     # --- agents --------------------------------------------------------------------------------
 
-    def add_agents(self, start: AgentStart, scene: Scene, time_limit: float | None = None) -> torch.Tensor:
-        """Add ``len(start)`` agents in ``scene``; returns their ids ``[n]``. Each starts at time 0,
-        without a goal (it holds its place); ``time_limit`` (s): it is done after that long.
+    def add_agents(self, start: AgentStart, scene: Scene, time_limit: float | None = None,
+                   start_time: float = 0.0) -> torch.Tensor:
+        """Add ``len(start)`` agents in ``scene``; returns their ids ``[n]``. Each starts at scene time
+        ``start_time`` (s; agents joining a shared dynamic scene late pass its current time, so they
+        see the door where the others see it), without a goal (it holds its place);
+        ``time_limit`` (s): it is done that long after its start.
 
         Raises :class:`RolloutError` before adding any agent if a start's pelvis, spine or head
         lies in solid scene (or outside the scene's volume)."""
@@ -278,9 +281,11 @@ class RolloutEngine:
             raise RolloutError(f"add_agents needs an AgentStart, got {type(start).__name__}")
         if time_limit is not None and not (np.isfinite(time_limit) and time_limit > 0):
             raise RolloutError(f"time_limit must be a positive number of seconds, got {time_limit}")
+        if not (np.isfinite(start_time) and start_time >= 0):
+            raise RolloutError(f"start_time must be a non-negative number of seconds, got {start_time}")
         key = self._register(scene)
         n = len(start)
-        volumes = scene.occupancy_at(0.0, device=self.device)
+        volumes = scene.occupancy_at(float(start_time), device=self.device)
         core = start.joints[:, CORE_JOINTS].to(self.device)
         inside = volumes.solid_at(torch.zeros(n, dtype=torch.int64, device=self.device), core)  # [n, 6]
         if bool(inside.any()):
@@ -308,8 +313,8 @@ class RolloutEngine:
         s["x"][rows] = features["x"].to(self.device, f)
         s["h"][rows] = features["h"].to(self.device, f)
         s["frame"][rows] = features["frame"].to(self.device, f)
-        s["t"][rows] = 0.0
-        s["time_limit"][rows] = float("inf") if time_limit is None else float(time_limit)
+        s["t"][rows] = float(start_time)
+        s["time_limit"][rows] = float("inf") if time_limit is None else float(start_time) + float(time_limit)
         s["joints"][rows] = start.joints.to(self.device, f)
         s["foot_rest"][rows] = start.foot_rest.to(self.device, f)
         s["poses"][rows] = start.poses.to(self.device, f)

@@ -171,11 +171,12 @@ def test_waypoints_advance_within_the_radius_and_the_last_one_holds(policy):
 def test_time_limit_stops_an_agent(policy):
     engine = RolloutEngine(policy)
     ids = engine.add_agents(standing_start(np.zeros((2, 3)), 0.0), room(), time_limit=0.2)
-    later = engine.add_agents(standing_start([1.0, 1.0, 0.0], 0.0), room())
+    later = engine.add_agents(standing_start([1.0, 1.0, 0.0], 0.0), room(), time_limit=0.3, start_time=1.0)
     trajectory = engine.run(0.5, progress=False)
-    assert trajectory.done[:2, 2].all() and not trajectory.done[:2, 1].any() and not trajectory.done[2].any()
+    assert trajectory.done[:2, 2].all() and not trajectory.done[:2, 1].any()
+    assert trajectory.done[2, 3] and not trajectory.done[2, 2]  # 0.3 s after its own start at scene time 1 s
     np.testing.assert_array_equal(trajectory.joints[:2, 2], trajectory.joints[:2, -1])  # done agents stand still
-    assert np.abs(trajectory.t[:, -1] - np.array([0.2, 0.2, 0.5])).max() < 1e-9
+    assert np.abs(trajectory.t[:, -1] - np.array([0.2, 0.2, 1.3])).max() < 1e-9
     assert ids.tolist() == [0, 1] and later.tolist() == [2]
 
 
