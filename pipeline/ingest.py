@@ -15,6 +15,7 @@ from pathlib import Path
 
 from mob_builder.corpora import SourceRef, get_corpus, list_corpora
 from mob_builder.errors import MobError, StoreWriteError
+from mob_builder.splits import held_out_fraction
 from mob_builder.store.lock import StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.store.writer import (
@@ -146,7 +147,9 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
     that failed before (unless ``retry_failed``). ``corpus_options`` go to the adapter (only
     generic adapters take any, e.g. ``smplx_dict``'s up axis). ``limit``: only the first N
     source files. A sequence longer than ``max_seconds`` at its source rate fails before it is
-    posed (None: no limit). Returns what this run did.
+    posed (None: no limit). The held-out fraction is ``test_fraction`` raised, on a small
+    folder, to keep a few test captures (:func:`~mob_builder.splits.held_out_fraction` over the
+    discovered source ids). Returns what this run did.
 
     The run holds the store's writer lock (waiting up to ``lock_timeout`` seconds for another
     writer, else :class:`~mob_builder.errors.StoreBusyError`). A store that cannot be written
@@ -188,11 +191,13 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
             refs.append(SourceRef(corpus=corpus, path=str(path), source_id=adapter.relative(path, source_dir),
                                   sha256=sha, size=size))
 
+        # captures are not known before the files are read: the discovered sources stand in for them
+        held_out = held_out_fraction(corpus, (adapter.relative(p, source_dir) for p in paths), options.test_fraction)
         run_id = uuid.uuid4().hex[:6]
         batches = plan_batches(refs, options.shard_size, workers)
         tasks = [ShardTask(store=out, shard=shard_name(b, run_id), corpus=corpus, corpus_root=str(source_dir),
                            sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())),
-                           spec=options.spec, body=options.body(), test_fraction=options.test_fraction,
+                           spec=options.spec, body=options.body(), test_fraction=held_out,
                            mirror=mirror, torch_threads=1 if (workers or scheduler) else None,
                            max_seconds=options.max_seconds)
                  for b in batches]

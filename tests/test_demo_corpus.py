@@ -356,3 +356,15 @@ def test_reach_raises_an_arm_in_front(posed):
         forward = forward_vectors(joints[frame:frame + 1])[0]
         assert (wrists[frame, side] - joints[frame, 0]) @ forward > 0.05, path.name
         assert rise[-1].max() < 0.1, path.name  # and lowers it again
+
+
+def test_demo_corpus_keeps_test_captures(corpus):
+    """The 24-file demo store has a test split: the ingest's held-out fraction (over the
+    discovered source ids, as ``pipeline.ingest`` computes it) puts 3 of its captures in test."""
+    from mob_builder.splits import DEFAULT_TEST_FRACTION, held_out_fraction, split_of
+
+    root, files = corpus
+    sources = [p.relative_to(root).as_posix() for p in files]
+    fraction = held_out_fraction("amass", sources, DEFAULT_TEST_FRACTION)
+    test = [s for s in sources if split_of("amass", s, fraction) == "test"]
+    assert len(test) == 3 and fraction > DEFAULT_TEST_FRACTION

@@ -12,7 +12,7 @@ from mob_builder.corpora import get_corpus
 from mob_builder.mirror import mirror_joints, mirror_motion, mirror_poses, mirror_record
 from mob_builder.process import process_sequence
 from mob_builder.record import VoxelSpec
-from mob_builder.splits import split_of
+from mob_builder.splits import DEFAULT_TEST_FRACTION, held_out_fraction, split_of
 from mob_builder.store.reader import MobStore
 from mob_builder.voxelize import MotionVoxelizer
 from pipeline.ingest import ingest
@@ -110,11 +110,29 @@ def test_mirrored_copies_stay_in_their_originals_split(tmp_path):
     for i in range(8):
         amass_npz(root / f"s{i}_poses.npz", num_frames=40, fps=60.0, seed=10 + i)
     out = tmp_path / "mob.zarr"
-    ingest(root, out, workers=0, progress=False, mirror=True, test_fraction=0.5)
+    ingest(root, out, workers=0, progress=False, mirror=True)  # the paper's 1.4 % alone would hold out none
     table = MobStore(str(out)).table
     split = dict(zip(table["sequence_id"], table["split"]))
     mirrored = [i for i in range(len(split)) if table["mirrored"][i]]
     assert len(mirrored) == 8 and len(split) == 16
-    assert set(table["split"]) == {"train", "test"}  # both splits used at 50 %
+    test = sorted(str(s) for s, part in split.items() if part == "test")
+    assert len(test) == 2 and test[1] == test[0] + "~mirror"  # one capture of 8, with its mirrored copy
     for i in mirrored:
         assert split[table["mirror_of"][i]] == table["split"][i]
+
+
+def test_small_corpora_keep_a_few_test_captures():
+    def held_out(n: int, fraction: float = DEFAULT_TEST_FRACTION) -> list[str]:
+        captures = [f"DemoSubject{i % 4}/take_{i:03d}.npz" for i in range(n)]
+        threshold = held_out_fraction("amass", captures, fraction)
+        return [c for c in captures if split_of("amass", c, threshold) == "test"]
+
+    # one test capture per 8 captures, at most 3; 7 or fewer hold nothing out
+    assert [len(held_out(n)) for n in (7, 8, 16, 24, 64)] == [0, 1, 2, 3, 3]
+    assert held_out(24) == held_out(24)  # deterministic
+    assert held_out(24, 0.0) == []  # nothing held out when asked for none
+    large = [f"s{i}/t.npz" for i in range(20000)]  # a real corpus keeps the requested fraction
+    assert held_out_fraction("amass", large) == DEFAULT_TEST_FRACTION
+    many = held_out(24, 0.5)
+    assert 3 < len(many) < 24  # a larger fraction is not lowered
+
