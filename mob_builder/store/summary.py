@@ -102,3 +102,22 @@ def format_summary(summary: dict, failures: bool = False) -> str:
     if not failures and len(summary["failed"]) > 5:
         lines.append(f"    ... {len(summary['failed']) - 5} more (--failures lists all)")
     return "\n".join(lines)
+
+
+def content_hash(path: str) -> dict:
+    """What a model was trained or evaluated on, as a fingerprint of the store at ``path``:
+    ``content_hash`` (sha256 over the schema version and every sequence's id, source sha256,
+    split and frame count, in id order: the same sequences give the same hash whatever the
+    sharding), and ``sequences`` / ``train`` / ``test`` counts."""
+    import hashlib
+
+    store = MobStore(path)
+    table = store.table
+    rows = sorted(zip(map(str, table["sequence_id"]), map(str, table["source_sha256"]), map(str, table["split"]),
+                      (int(n) for n in table["frame_count"])))
+    digest = hashlib.sha256(f"mob-schema-{store.attrs.get('mob_schema_version')}\n".encode())
+    for row in rows:
+        digest.update(("\t".join(map(str, row)) + "\n").encode())
+    splits = [r[2] for r in rows]
+    return {"content_hash": digest.hexdigest(), "sequences": len(rows), "train": splits.count("train"),
+            "test": splits.count("test")}

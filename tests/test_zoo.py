@@ -1,0 +1,160 @@
+"""The model zoo: register from a report, verify, download (file://) into a cache, refuse damaged
+or pickled files without running them."""
+
+from __future__ import annotations
+
+import builtins
+import hashlib
+import json
+import shutil
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from hoi_controller import zoo
+from hoi_controller.config import PRESETS
+from hoi_controller.model import Controller
+from hoi_controller.zoo.cli import app
+from hoi_controller.zoo.weights import WeightsError, build_controller, read_weights, write_weights
+
+
+@pytest.fixture
+def private_zoo(tmp_path, monkeypatch):
+    """An empty registry and cache of the test's own."""
+    registry = tmp_path / "zoo" / "registry.json"
+    registry.parent.mkdir()
+    registry.write_text(json.dumps({"format": 1, "models": {}}))
+    monkeypatch.setenv("HOI_ZOO_REGISTRY", str(registry))
+    monkeypatch.setenv("HOI_ZOO_CACHE", str(tmp_path / "cache"))
+    return registry
+
+
+@pytest.fixture
+def weights_file(tmp_path):
+    torch.manual_seed(0)
+    model = Controller(PRESETS["tiny"].model)
+    return write_weights(tmp_path / "run" / "tiny.safetensors", model.state_dict(), PRESETS["tiny"],
+                         {"step": 3, "stores": [], "code_version": "test"})
+
+
+def report_for(path, folder):
+    """A report as hoi-eval writes its header, for the checkpoint at ``path``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    row = {"clips": 2, "suc": 50.0, "dt": 12.5, "time": 1.2, "fs": 3.0, "pen": 4.0, "erp": 1.5}
+    (folder / "metrics.json").write_text(json.dumps({
+        "checkpoint": {"source": str(path), "sha256": sha}, "rows": {"model": row, "gt": dict(row, suc=100.0)},
+        "stores": [{"store": "demo", "content_hash": "ab" * 32}], "clips": 2, "split": "test", "seed": 0}))
+    return folder
+
+
+def test_weights_round_trip_and_rebuild_the_same_network(weights_file):
+    weights = read_weights(weights_file)
+    model = build_controller(weights.state, weights.config, str(weights_file))
+    reference = Controller(PRESETS["tiny"].model)
+    torch.manual_seed(0)
+    reference = Controller(PRESETS["tiny"].model)
+    for key, value in reference.state_dict().items():
+        assert torch.equal(model.state_dict()[key], value), key
+    assert weights.config == PRESETS["tiny"] and weights.meta["step"] == 3
+
+
+def test_register_verify_list_show(private_zoo, weights_file, tmp_path):
+    report = report_for(weights_file, tmp_path / "report")
+    runner = CliRunner()
+    result = runner.invoke(app, ["register", str(weights_file), "--eval", str(report), "--name", "t1"])
+    assert result.exit_code == 0, result.output
+    item = json.loads(private_zoo.read_text())["models"]["t1"]
+    shipped = private_zoo.parent / item["file"]
+    assert item["sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()
+    assert item["metrics"]["model"]["suc"] == 50.0 and item["eval"]["clips"] == 2
+    assert item["config"]["model"]["d_model"] == PRESETS["tiny"].model.d_model
+    assert runner.invoke(app, ["verify", "t1"]).exit_code == 0
+    listed = runner.invoke(app, ["list"])
+    assert "t1" in listed.output and "Suc % 50.00" in listed.output
+    assert json.loads(runner.invoke(app, ["show", "t1"]).output)["sha256"] == item["sha256"]
+    unknown = runner.invoke(app, ["show", "nope"])
+    assert unknown.exit_code == 1 and "no model 'nope'" in unknown.output and "t1" in unknown.output
+
+
+def test_register_refuses_a_report_of_another_checkpoint(private_zoo, weights_file, tmp_path):
+    other = tmp_path / "other.safetensors"
+    shutil.copy(weights_file, other)
+    with open(other, "ab") as f:
+        f.write(b" ")
+    report = report_for(other, tmp_path / "report")
+    with pytest.raises(zoo.ZooError, match="evaluated a checkpoint with sha256"):
+        zoo.register(weights_file, report, "t2")
+    assert json.loads(private_zoo.read_text())["models"] == {}
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_verify_names_the_file_and_both_hashes(private_zoo, weights_file, tmp_path, damage):
+    item = zoo.register(weights_file, report_for(weights_file, tmp_path / "report"), "t3")
+    shipped = private_zoo.parent / item["file"]
+    data = bytearray(shipped.read_bytes())
+    if damage == "flip":
+        data[-10] ^= 0xFF
+    else:
+        data = data[: len(data) // 2]
+    shipped.write_bytes(bytes(data))
+    bad = hashlib.sha256(bytes(data)).hexdigest()
+    result = CliRunner().invoke(app, ["verify", "t3"])
+    assert result.exit_code == 1
+    text = " ".join(result.output.split())
+    assert str(shipped) in text and item["sha256"] in text and bad in text
+
+
+def test_download_over_file_url_into_the_cache(private_zoo, weights_file, tmp_path):
+    item = zoo.register(weights_file, report_for(weights_file, tmp_path / "report"), "t4")
+    served = tmp_path / "served.safetensors"
+    shipped = private_zoo.parent / item["file"]
+    shutil.move(shipped, served)  # not shipped: only downloadable
+    registry = json.loads(private_zoo.read_text())
+    registry["models"]["t4"]["url"] = served.as_uri()
+    private_zoo.write_text(json.dumps(registry))
+    assert zoo.local_path("t4") is None
+    path = zoo.download("t4", progress=False)
+    assert path.parent == tmp_path / "cache" and zoo.verify("t4") == path
+    content = served.read_bytes()
+    served.unlink()  # offline: the cached copy is used
+    assert zoo.download("t4", progress=False) == path
+
+    # a server with a corrupted or truncated file: refused, the cache keeps nothing
+    path.unlink()
+    data = bytearray(content)
+    data[-5] ^= 1
+    served.write_bytes(bytes(data))
+    with pytest.raises(zoo.ZooError, match="does not match the registry's"):
+        zoo.download("t4", progress=False)
+    served.write_bytes(bytes(data[:1000]))
+    with pytest.raises(zoo.ZooError, match="truncated download"):
+        zoo.download("t4", progress=False)
+    assert not list((tmp_path / "cache").iterdir())
+
+
+class WritesAFile:
+    """Unpickling this opens (creates) a file: proof that a loader ran code from the checkpoint."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (builtins.open, (str(self.path), "w"))
+
+
+def test_pickled_payloads_are_refused_without_running(private_zoo, tmp_path):
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.pt"
+    torch.save({"checkpoint_version": 2, "model": WritesAFile(marker)}, evil)
+    report = report_for(evil, tmp_path / "report")
+    result = CliRunner().invoke(app, ["register", str(evil), "--eval", str(report), "--name", "evil"])
+    assert result.exit_code == 1 and "refused" in result.output and "io.open" in result.output
+    assert not marker.exists()
+    # a safetensors name on a pickle is refused by the format, not loaded
+    disguised = tmp_path / "evil.safetensors"
+    shutil.copy(evil, disguised)
+    with pytest.raises(WeightsError, match="not a readable safetensors"):
+        read_weights(disguised)
+    assert not marker.exists()
