@@ -141,28 +141,54 @@ def erp(a: np.ndarray, a_lengths: np.ndarray, b: np.ndarray, b_lengths: np.ndarr
     return cost[la, lb, np.arange(n)].mean(axis=-1)
 
 
+#: A vertex within this distance (m) of a free voxel does not penetrate: float rounding of a posed
+#: vertex (posing from the stored, floor-shifted translation) moves points on a voxel face.
+FACE_TOLERANCE = 1e-4
+#: Bodies handled per array pass of :func:`body_penetration` (bounds its ``[rows, V, 8]`` temporaries).
+PENETRATION_ROWS = 8
+_KEY_BITS = 20  # voxel keys: 20 bits per axis, indices within +-2^19 of the volume
+
+
 def body_penetration(vertices: torch.Tensor | np.ndarray, scenes: SceneVolumes,
-                     volume_index: torch.Tensor | np.ndarray | None = None) -> torch.Tensor:
-    """``[B]`` int64: solid voxels of ``scenes`` holding at least one of each body's vertices.
+                     volume_index: torch.Tensor | np.ndarray | None = None,
+                     tolerance: float = FACE_TOLERANCE) -> torch.Tensor:
+    """``[B]`` int64: distinct solid voxels of ``scenes`` that hold a vertex of each body.
 
     ``vertices [B, V, 3]`` world m, one posed body per row; ``volume_index [B]`` the scene volume
     of each row (default: row ``b`` -> volume ``b``). Voxels outside a volume count as solid
-    (the edge of the known world is a wall), each distinct voxel once. Voxel indices use the
-    voxelizer's float32 ``1 / unit`` rounding, so MOB's own frames land in the voxels it freed.
+    (the edge of the known world is a wall), each distinct voxel once. A vertex counts only if
+    every point within ``tolerance`` of it (the 8 corners of that cube) is solid, so MOB's own
+    frames, whose vertices freed their voxels, score 0 whatever the rounding of their posing.
     """
     verts = torch.as_tensor(vertices)
     rows = verts.shape[0]
     index = torch.arange(rows) if volume_index is None else torch.as_tensor(volume_index, dtype=torch.int64)
     index = index.to(scenes.device)
     verts = verts.to(scenes.device, torch.float32)
-    origin = scenes.origins[index].to(torch.float32)[:, None, :]
-    reciprocal = (1.0 / scenes.units[index]).to(torch.float32)[:, None, None]
-    ijk = torch.floor((verts - origin) * reciprocal).to(torch.int64)  # [B, V, 3]
-    solid = scenes.solid_voxels(index, ijk)  # [B, V]
-    which, vertex = torch.nonzero(solid, as_tuple=True)
-    keys = torch.cat([which[:, None], ijk[which, vertex]], dim=1)  # [M, 4]: row, i, j, k
-    distinct = torch.unique(keys, dim=0)
-    return torch.bincount(distinct[:, 0], minlength=rows) if distinct.numel() else torch.zeros(rows, dtype=torch.int64)
+    corners = torch.tensor([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=torch.float32,
+                           device=scenes.device)
+    offset, width = 1 << (_KEY_BITS - 1), 1 << _KEY_BITS
+    counts = []
+    for start in range(0, rows, PENETRATION_ROWS):
+        part, where = verts[start:start + PENETRATION_ROWS], index[start:start + PENETRATION_ROWS]
+        origin = scenes.origins[where].to(torch.float32)[:, None, :]
+        scale = (1.0 / scenes.units[where]).to(torch.float32)[:, None, None]
+        coords = (part - origin) * scale  # [b, V, 3] voxels (the voxelizer's float32 rounding)
+        ijk = torch.floor(coords).to(torch.int64)
+        inside = scenes.solid_voxels(where, ijk)  # [b, V]
+        slack = tolerance * scale[:, 0, 0]  # [b] voxels
+        frac = coords - ijk.to(torch.float32)
+        near = inside & ((frac < slack[:, None, None]) | (frac > 1.0 - slack[:, None, None])).any(dim=-1)
+        if bool(near.any()):  # the few solid vertices near a face: solid all around them?
+            bi, vi = torch.nonzero(near, as_tuple=True)
+            around = torch.floor(coords[bi, vi][:, None, :] + corners * slack[bi, None, None]).to(torch.int64)
+            inside[bi, vi] = scenes.solid_voxels(where[bi], around).all(dim=1)
+        key = ((ijk[..., 0] + offset) * width + (ijk[..., 1] + offset)) * width + (ijk[..., 2] + offset)
+        key = torch.where(inside, key, torch.full_like(key, -1)).sort(dim=1).values
+        new = torch.ones_like(inside)
+        new[:, 1:] = key[:, 1:] != key[:, :-1]
+        counts.append((new & (key >= 0)).sum(dim=1))
+    return torch.cat(counts) if counts else torch.zeros(0, dtype=torch.int64)
 
 
 def clip_metrics(joints: np.ndarray, fps: float, lengths: np.ndarray, targets: np.ndarray, mask: np.ndarray,

@@ -169,3 +169,11 @@ def test_body_penetration_counts_distinct_solid_voxels():
     counts = body_penetration(torch.from_numpy(np.stack([body, body])), scenes)
     assert counts.tolist() == [3, 1]  # the empty second scene: only the outside point
     assert body_penetration(body[None], scenes, volume_index=np.array([1])).tolist() == [1]
+
+
+def test_body_penetration_ignores_vertices_on_a_free_voxels_face():
+    volume = np.zeros((4, 4, 4), bool)
+    volume[2:] = True  # x >= 0.2 m solid
+    scenes = SceneVolumes.from_dense([volume], [(0.0, 0.0, 0.0)], [0.1])
+    on_face = np.array([[[0.2 + 2e-5, 0.15, 0.15], [0.2 + 5e-3, 0.25, 0.15]]], np.float32)
+    assert body_penetration(on_face, scenes).tolist() == [1]  # the first is 0.02 mm from free space
