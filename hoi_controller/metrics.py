@@ -26,7 +26,9 @@ Definitions (paper section 4.1; where the paper is silent the choice is stated):
 * **ERP** (m): edit distance with real penalty (Chen and Ng 2004) between generated and GT
   end-effector trajectories, each expressed relative to the clip's start root position (the gap
   element is that start point), averaged over the 5 end effectors. Generated trajectories are
-  cut at the reaching frame when the clip was reached. Reference only (not "lower is better").
+  cut after their closest approach to the goal (what comes after is standing at the goal or
+  wandering off, which the GT clip, ending at its goal, does not have; the GT scores 0).
+  Reference only (not "lower is better").
 
 :func:`clip_metrics` computes all of them per clip; :func:`aggregate` gives the table row.
 """
@@ -208,7 +210,8 @@ def clip_metrics(joints: np.ndarray, fps: float, lengths: np.ndarray, targets: n
     reach = first_reach(distance, penetration, lengths)
     reached = reach >= 0
     start = joints[:, 0, 0]  # start root position [N, 3]
-    cut = np.where(reached, reach + 1, lengths)
+    closest = np.where(_valid(lengths, distance.shape[1]), distance, np.inf).argmin(axis=1)
+    cut = closest + 1
     stride = max(int(round(gt_fps / fps)), 1)
     gt = np.asarray(gt_joints, np.float64)[:, ::stride]
     gt_len = (np.asarray(gt_lengths) - 1) // stride + 1

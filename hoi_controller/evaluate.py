@@ -1,0 +1,439 @@
+"""``hoi-eval``: the paper's goal-reaching protocol (Table 1) on MOB test sequences.
+
+Clips (:func:`eval_clips`): every test sequence is cut into consecutive 3 s clips (90 frames at
+30 FPS, the paper's "about 30k 3-second clips"); a clip's start is its first frame (with the
+two 10 FPS steps before it for velocities, clamped at the sequence start), its goal the five
+goal joints (root, wrists, feet) of its last frame, its scene the sequence's own occupancy.
+
+Methods, each turned into 10 FPS world joints plus posed body vertices and scored by the same
+:func:`hoi_controller.metrics.clip_metrics`:
+
+* ``gt``: the clip itself (3 s). By construction of MOB it scores Suc 100, DT 0, PEN 0;
+* ``model``: the controller, ``seconds`` (10) of generation on the rollout engine, all clips of
+  a batch at once, each in its own scene, the goal radius at the success radius;
+* ``straight-line``: ignores occupancy: replays a standing straight walk (the demo corpus's
+  ``walk_straight``, posed once) along the line from the start root to the goal root, then
+  stands still. It reaches goals in the open and walks through whatever is in the way.
+
+Batches are written to ``OUT/batches/`` as they finish; a rerun with the same arguments skips
+finished batches (resumable) and every batch seeds its own engine from ``(seed, batch)``
+(deterministic for a seed, whatever was resumed). Output: ``metrics.json`` (per clip and
+aggregate, the stores' content hashes, the checkpoint's sha256), ``table.md`` in the paper's
+layout, and plots when matplotlib is installed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hoi_controller.metrics import SUCCESS_RADIUS, TABLE_COLUMNS, aggregate, body_penetration, clip_metrics
+from mob_builder.canonical.volumes import SceneVolumes
+from mob_builder.conventions import CONTROLLER_FPS, GOAL_JOINTS, NUM_POSE_JOINTS, TARGET_FPS
+from mob_builder.errors import MobError
+
+#: Clip length (s) and generation time (s) of the paper's protocol.
+CLIP_SECONDS = 3.0
+GENERATE_SECONDS = 10.0
+#: 30 FPS frames per 10 FPS step.
+STRIDE = int(round(TARGET_FPS / CONTROLLER_FPS))
+#: Methods in table order.
+METHODS = ("gt", "model", "straight-line")
+METHOD_LABELS = {"gt": "GT", "model": "Ours ({name})", "straight-line": "Straight line (no occupancy)"}
+REPORT_FORMAT = 1
+
+
+class EvalError(MobError):
+    """An evaluation that cannot run (no test clips, unreadable store or checkpoint, bad out folder)."""
+
+
+@dataclass
+class EvalClip:
+    """One 3 s test clip: 30 FPS ``joints [F, 22, 3]``, ``poses [F, 52, 3]``, ``trans [F, 3]``
+    (world m, the store's frame) of frames ``start .. start + F - 1`` of ``sequence_id``; its
+    scene volume (``scene [X, Y, Z]`` bool on ``origin``, ``unit``) and ``foot_rest [4]`` m."""
+
+    store: str
+    sequence_id: str
+    corpus: str
+    start: int
+    joints: np.ndarray
+    poses: np.ndarray
+    trans: np.ndarray
+    foot_rest: np.ndarray
+    scene: np.ndarray = field(repr=False)
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    unit: float = 0.04
+
+    @property
+    def name(self) -> str:
+        return f"{self.sequence_id}@{self.start}"
+
+    @property
+    def goal(self) -> np.ndarray:
+        """``[5, 3]`` world m: the goal joints of the clip's last frame."""
+        return self.joints[-1, list(GOAL_JOINTS)].astype(np.float64)
+
+
+def eval_clips(stores: list[str], split: str = "test", clip_seconds: float = CLIP_SECONDS,
+               max_clips: int | None = None) -> list[EvalClip]:
+    """The clips of every ``split`` sequence of ``stores``, in store and id order."""
+    from mob_builder.store.reader import MobStore
+
+    frames = int(round(clip_seconds * TARGET_FPS)) + 1
+    clips: list[EvalClip] = []
+    for path in stores:
+        try:
+            store = MobStore(str(path))
+            table = store.table
+        except MobError as exc:
+            raise EvalError(f"{path}: cannot read the store ({exc})") from None
+        order = sorted(range(len(table["sequence_id"])), key=lambda k: str(table["sequence_id"][k]))
+        for i in order:
+            if str(table["split"][i]) != split or int(table["frame_count"][i]) < frames:
+                continue
+            seq = store.read(str(table["shard"][i]), int(table["row"][i]))
+            for start in range(0, seq.joints.shape[0] - frames + 1, frames - 1):
+                part = slice(start, start + frames)
+                clips.append(EvalClip(
+                    store=str(path), sequence_id=str(table["sequence_id"][i]), corpus=str(table["corpus"][i]),
+                    start=start, joints=seq.joints[part].astype(np.float64), poses=seq.poses[part],
+                    trans=seq.trans[part], foot_rest=np.asarray(seq.row["foot_rest_height"], np.float64),
+                    scene=seq.scene, origin=tuple(float(v) for v in seq.grid.origin), unit=float(seq.grid.unit)))
+                if max_clips is not None and len(clips) >= max_clips:
+                    return clips
+    return clips
+
+
+def clip_volumes(clips: list[EvalClip], device=None) -> SceneVolumes:
+    """One scene volume per clip (clips of one sequence share the array)."""
+    return SceneVolumes.from_dense([c.scene for c in clips], [c.origin for c in clips], [c.unit for c in clips],
+                                   device=device)
+
+
+def pose_vertices(body, poses: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """Posed vertices ``[F, V, 3]`` (m) of ``poses [F, 52 or 22, 3]`` (hands flat when 22) and
+    ``trans [F, 3]`` on ``body`` (a :class:`~mob_builder.body.BodyModel`)."""
+    from mob_builder.motion import MotionSequence
+
+    full = np.zeros((poses.shape[0], NUM_POSE_JOINTS, 3), np.float32)
+    full[:, : poses.shape[1]] = poses
+    seq = MotionSequence(poses=full, trans=trans, betas=np.zeros(0), gender="neutral", fps=CONTROLLER_FPS,
+                         family="smplh", source="hoi-eval")
+    return body.pose(seq, 0, seq.num_frames).vertices
+
+
+# --- the methods: each returns 10 FPS joints [N, S, 22, 3], lengths [N] and penetration [N, S] ---------
+
+
+@dataclass
+class Run:
+    """One method's motion of a batch of clips at 10 FPS: ``joints [N, S, 22, 3]`` world m,
+    ``lengths [N]`` real steps, ``penetration [N, S]`` solid voxels per step."""
+
+    joints: np.ndarray
+    lengths: np.ndarray
+    penetration: np.ndarray
+
+
+def penetration_of(vertices: list[np.ndarray], clips: list[EvalClip], steps: int) -> np.ndarray:
+    """``[N, steps]`` body penetration of each clip's posed frames (``vertices[n] [S_n, V, 3]``)."""
+    volumes = clip_volumes(clips)
+    out = np.zeros((len(clips), steps), np.int64)
+    for n, verts in enumerate(vertices):
+        index = torch.full((verts.shape[0],), n, dtype=torch.int64)
+        out[n, : verts.shape[0]] = body_penetration(torch.from_numpy(np.ascontiguousarray(verts)), volumes,
+                                                    index).numpy()
+    return out
+
+
+def ground_truth(clips: list[EvalClip], body) -> Run:
+    """The GT clips at 10 FPS (every third frame), posed on ``body``."""
+    joints = np.stack([c.joints[::STRIDE] for c in clips])
+    vertices = [pose_vertices(body, c.poses[::STRIDE], c.trans[::STRIDE]) for c in clips]
+    return Run(joints, np.full(len(clips), joints.shape[1]), penetration_of(vertices, clips, joints.shape[1]))
+
+
+class StraightLineWalker:
+    """The occupancy-blind baseline: one straight walk, posed once, laid along each clip's line.
+
+    The walk is the demo corpus's ``walk_straight`` (seeded, 0.94 m/s) at 10 FPS; for a clip it
+    is turned about z so that it heads from the start root to the goal root, moved to start at
+    the clip's start root, and cut where it has covered that distance; it then holds its last
+    frame to the end of the generation time.
+    """
+
+    def __init__(self, body, seconds: float = GENERATE_SECONDS, seed: int = 0) -> None:
+        from mob_builder.demo import demo_motion
+
+        arrays = demo_motion("walk_straight", np.random.default_rng(seed), TARGET_FPS, seconds + 1.0)
+        poses = arrays["poses"][::STRIDE].reshape(-1, NUM_POSE_JOINTS, 3)
+        trans = arrays["trans"][::STRIDE]
+        from mob_builder.motion import MotionSequence
+
+        seq = MotionSequence(poses=poses, trans=trans, betas=np.zeros(0), gender="neutral", fps=CONTROLLER_FPS,
+                             family="smplh", source="demo:walk_straight")
+        posed = body.pose(seq, 0, seq.num_frames)
+        root = posed.joints[:, 0].astype(np.float64)
+        heading = root[-1, :2] - root[0, :2]
+        turn = -math.atan2(heading[1], heading[0])  # walk along +x from the origin
+        self.joints = self._place(posed.joints.astype(np.float64), turn, -root[0, :2])
+        self.vertices = self._place(posed.vertices.astype(np.float32), turn, -root[0, :2].astype(np.float32))
+        self.progress = self.joints[:, 0, 0]  # metres walked along +x, per step
+        self.steps = int(round(seconds * CONTROLLER_FPS)) + 1
+
+    @staticmethod
+    def _place(points: np.ndarray, angle: float, shift_xy: np.ndarray, after=(0.0, 0.0)) -> np.ndarray:
+        out = points.copy()
+        out[..., :2] += shift_xy.astype(points.dtype)
+        c, s = math.cos(angle), math.sin(angle)
+        x, y = out[..., 0].copy(), out[..., 1].copy()
+        out[..., 0], out[..., 1] = c * x - s * y + after[0], s * x + c * y + after[1]
+        return out
+
+    def frames(self, start_xy: np.ndarray, goal_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(joints [S, 22, 3], vertices [S, V, 3])`` walking from ``start_xy`` to ``goal_xy``."""
+        line = np.asarray(goal_xy, np.float64) - np.asarray(start_xy, np.float64)
+        distance = float(np.linalg.norm(line))
+        walked = int(np.searchsorted(self.progress, distance)) if distance > 0 else 0
+        walked = min(walked, len(self.progress) - 1)
+        order = np.minimum(np.arange(self.steps), walked)
+        angle = math.atan2(line[1], line[0])
+        joints = self._place(self.joints[order], angle, np.zeros(2), start_xy)
+        vertices = self._place(self.vertices[order], angle, np.zeros(2, np.float32), start_xy)
+        return joints, vertices
+
+    def run(self, clips: list[EvalClip]) -> Run:
+        joints, vertices = [], []
+        for c in clips:
+            j, v = self.frames(c.joints[0, 0, :2], c.goal[0, :2])
+            joints.append(j)
+            vertices.append(v)
+        joints = np.stack(joints)
+        return Run(joints, np.full(len(clips), joints.shape[1]), penetration_of(vertices, clips, joints.shape[1]))
+
+
+def model_run(policy, clips: list[EvalClip], body, seconds: float = GENERATE_SECONDS, seed: int = 0,
+              device=None, progress: bool = False) -> Run:
+    """The controller on all ``clips`` at once (one rollout engine, each clip in its own scene)."""
+    from hoi_controller.rollout import RolloutEngine
+    from hoi_controller.starts import AgentStart, start_from_sequence
+    from mob_builder.scene import StaticScene
+    from mob_builder.grid import VoxelGrid
+
+    engine = RolloutEngine(policy, device=device, seed=seed)
+    for c in clips:
+        start = start_from_sequence(c.store, c.sequence_id, frame=c.start)
+        scene = StaticScene(c.scene, VoxelGrid(c.origin, c.unit, tuple(c.scene.shape)), name=c.sequence_id)
+        ids = engine.add_agents(AgentStart.cat([start]), scene)
+        engine.set_goal(ids, torch.as_tensor(c.goal[None]), torch.ones(1, 5, dtype=torch.bool), radius=SUCCESS_RADIUS)
+    trajectory = engine.run(seconds, progress=progress)
+    joints = np.asarray(trajectory.joints, np.float64)
+    poses, trans = np.asarray(trajectory.poses), np.asarray(trajectory.trans)
+    vertices = [pose_vertices(body, poses[n], trans[n]) for n in range(len(clips))]
+    return Run(joints, np.full(len(clips), joints.shape[1]), penetration_of(vertices, clips, joints.shape[1]))
+
+
+def score(run: Run, clips: list[EvalClip]) -> dict[str, np.ndarray]:
+    """:func:`clip_metrics` of ``run`` against the clips' GT at 30 FPS."""
+    targets = np.stack([c.goal for c in clips])
+    gt = np.stack([c.joints for c in clips])
+    return clip_metrics(run.joints, CONTROLLER_FPS, run.lengths, targets, np.ones((len(clips), 5), bool),
+                        run.penetration, np.stack([c.foot_rest for c in clips]), gt, TARGET_FPS,
+                        np.full(len(clips), gt.shape[1]))
+
+
+# --- the command ---------------------------------------------------------------------------------
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _json_values(metrics: dict[str, np.ndarray], n: int) -> list[dict]:
+    def plain(v):
+        v = v.item() if hasattr(v, "item") else v
+        return None if isinstance(v, float) and math.isnan(v) else v
+
+    return [{k: plain(v[i]) for k, v in metrics.items()} for i in range(n)]
+
+
+def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = "test", clips: int | None = None,
+             batch_size: int = 32, seconds: float = GENERATE_SECONDS, seed: int = 0, device=None,
+             methods: tuple[str, ...] = METHODS, body_model: str = "mannequin", model_dir: str | None = None,
+             progress: bool = True, plots: bool = True, log=print) -> dict:
+    """Run the protocol and write ``out/metrics.json``, ``out/table.md`` (and plots); the report dict."""
+    from tqdm import tqdm
+
+    from mob_builder.body import load_body_model
+    from mob_builder.store.summary import content_hash
+
+    out = Path(out)
+    methods = tuple(m for m in METHODS if m in methods)
+    if "model" in methods and not checkpoint:
+        raise EvalError("--checkpoint is needed to evaluate the model (or leave 'model' out of --methods)")
+    policy = None
+    if "model" in methods:
+        from hoi_controller.policy import load_policy
+
+        policy = load_policy(checkpoint, device=device or "cpu")
+    selected = eval_clips(stores, split, max_clips=clips)
+    if not selected:
+        raise EvalError(f"no {split} clips of {CLIP_SECONDS:g} s in {', '.join(map(str, stores))}")
+    body = load_body_model(body_model, model_dir)
+    store_records = []
+    for path in stores:
+        try:
+            store_records.append({"store": str(path), **content_hash(str(path))})
+        except MobError as exc:
+            raise EvalError(f"{path}: cannot read the store ({exc})") from None
+    settings = {"checkpoint_sha256": policy.sha256 if policy else None, "stores": store_records, "split": split,
+                "clips": len(selected), "batch_size": batch_size, "seconds": seconds, "seed": seed,
+                "methods": list(methods), "body_model": body_model}
+    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    batches_dir = out / "batches" / key
+    batches_dir.mkdir(parents=True, exist_ok=True)
+    walker = StraightLineWalker(body, seconds) if "straight-line" in methods else None
+    per_method: dict[str, list[dict]] = {m: [] for m in methods}
+    paths: dict[str, list] = {m: [] for m in methods}
+    count = math.ceil(len(selected) / batch_size)
+    bar = tqdm(total=count, desc="hoi-eval", unit="batch", disable=not progress)
+    for b in range(count):
+        part = selected[b * batch_size:(b + 1) * batch_size]
+        done = batches_dir / f"batch-{b:05d}.json"
+        if done.exists():
+            saved = json.loads(done.read_text())
+        else:
+            saved = {}
+            for method in methods:
+                if method == "gt":
+                    run = ground_truth(part, body)
+                elif method == "model":
+                    run = model_run(policy, part, body, seconds, seed=seed * 100_003 + b, device=device)
+                else:
+                    run = walker.run(part)
+                saved[method] = {"clips": _json_values(score(run, part), len(part)),
+                                 "paths": [run.joints[n, : run.lengths[n], 0, :2].round(3).tolist()
+                                           for n in range(len(part))]}
+            tmp = done.with_name(done.name + ".tmp")
+            tmp.write_text(json.dumps(saved))
+            os.replace(tmp, done)  # a batch is done only once whole
+        for method in methods:
+            for clip, row in zip(part, saved[method]["clips"]):
+                per_method[method].append({"clip": clip.name, "corpus": clip.corpus, **row})
+            paths[method] += saved[method]["paths"]
+        bar.update(1)
+    bar.close()
+    rows = {}
+    for method in methods:
+        table = per_method[method]
+        arrays = {k: np.array([np.nan if r[k] is None else r[k] for r in table], dtype=np.float64)
+                  for k in ("time", "dt", "fs", "pen", "erp", "start_distance")}
+        arrays["reached"] = np.array([bool(r["reached"]) for r in table])
+        rows[method] = aggregate(arrays)
+        by_corpus = {}
+        for corpus in sorted({r["corpus"] for r in table}):
+            pick = np.array([r["corpus"] == corpus for r in table])
+            by_corpus[corpus] = aggregate({k: v[pick] for k, v in arrays.items()})
+        rows[method]["by_corpus"] = by_corpus
+    report = {
+        "format": REPORT_FORMAT,
+        "checkpoint": {"source": str(checkpoint) if checkpoint else None,
+                       "sha256": policy.sha256 if policy else None},
+        "stores": store_records, "split": split, "clips": len(selected), "seed": seed, "seconds": seconds,
+        "protocol": {"clip_seconds": CLIP_SECONDS, "fps": CONTROLLER_FPS, "success_radius_m": SUCCESS_RADIUS},
+        "rows": {m: {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in rows[m].items()}
+                 for m in methods},
+        "per_clip": per_method,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "metrics.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1))
+    os.replace(tmp, out / "metrics.json")
+    name = Path(str(checkpoint)).stem if checkpoint else ""
+    (out / "table.md").write_text(markdown_table(report, name) + "\n")
+    if plots:
+        write_plots(report, paths, out, log)
+    return report
+
+
+def markdown_table(report: dict, name: str = "") -> str:
+    """The paper's Table 1 layout: one row per method."""
+    header = "| Method | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    lines = [header, "|---" * (len(TABLE_COLUMNS) + 1) + "|"]
+    for method, row in report["rows"].items():
+        cells = ["-" if row.get(k) is None else f"{row[k]:.2f}" for k, _ in TABLE_COLUMNS]
+        label = METHOD_LABELS.get(method, method).format(name=name or "model")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"{report['clips']} clips of {report['protocol']['clip_seconds']:g} s from the {report['split']} split "
+                 f"of {', '.join(Path(s['store']).name for s in report['stores'])}; {report['seconds']:g} s generated; "
+                 "DT cm, Time s (successful clips), FS %, PEN voxels per frame, ERP m.")
+    return "\n".join(lines)
+
+
+def write_plots(report: dict, paths: dict[str, list], out: Path, log=print) -> list[Path]:
+    """success.png (success against start-to-goal distance), corpora.png (Suc per corpus),
+    paths.png (a few top-down root paths). Skipped with a note when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log("plots skipped: matplotlib is not installed (pip install matplotlib)")
+        return []
+    written = []
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for method, rows in report["per_clip"].items():
+        d = np.array([r["start_distance"] for r in rows])
+        ok = np.array([bool(r["reached"]) for r in rows], float)
+        edges = np.linspace(0.0, max(float(d.max()), 0.5) + 1e-6, 6)
+        which = np.clip(np.digitize(d, edges) - 1, 0, len(edges) - 2)
+        rate = [ok[which == i].mean() * 100 if (which == i).any() else np.nan for i in range(len(edges) - 1)]
+        ax.plot((edges[:-1] + edges[1:]) / 2, rate, marker="o", label=method)
+    ax.set_xlabel("start-to-goal distance (m)")
+    ax.set_ylabel("Suc %")
+    ax.legend()
+    fig.tight_layout()
+    written.append(out / "success.png")
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    corpora = sorted({c for row in report["rows"].values() for c in row["by_corpus"]})
+    width = 0.8 / max(len(report["rows"]), 1)
+    for k, (method, row) in enumerate(report["rows"].items()):
+        ax.bar(np.arange(len(corpora)) + k * width, [row["by_corpus"].get(c, {}).get("suc") or 0 for c in corpora],
+               width, label=method)
+    ax.set_xticks(np.arange(len(corpora)) + 0.4 - width / 2, corpora)
+    ax.set_ylabel("Suc %")
+    ax.legend()
+    fig.tight_layout()
+    written.append(out / "corpora.png")
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(5, 5))
+    for method, tracks in paths.items():
+        for n, track in enumerate(tracks[:4]):
+            xy = np.asarray(track)
+            ax.plot(xy[:, 0], xy[:, 1], label=method if n == 0 else None)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend()
+    fig.tight_layout()
+    written.append(out / "paths.png")
+    fig.savefig(written[-1], dpi=100)
+    plt.close(fig)
+    return written

@@ -1,0 +1,65 @@
+"""hoi-eval: the GT row is exact on MOB clips; the straight-line baseline reaches open goals and
+walks through solid in cramped ones."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hoi_controller.evaluate import EvalClip, StraightLineWalker, eval_clips, ground_truth, score
+
+
+@pytest.fixture(scope="module")
+def body():
+    from mob_builder.body import load_body_model
+
+    return load_body_model("mannequin")
+
+
+@pytest.fixture(scope="module")
+def walker(body):
+    return StraightLineWalker(body, seconds=4.0)
+
+
+def test_gt_row_is_exact_on_mob_clips(demo_store, body):
+    clips = eval_clips([str(demo_store)], split="train", max_clips=2)  # the 4-motion store holds no test split
+    assert len(clips) == 2 and all(c.joints.shape[0] == 91 for c in clips)
+    run = ground_truth(clips, body)
+    m = score(run, clips)
+    assert m["reached"].all()
+    assert np.all(m["dt"] == 0.0) and np.all(run.penetration == 0) and np.all(m["pen"] == 0.0)
+    assert np.all(m["erp"] == 0.0)  # a clip against itself
+    # the same clips one frame later would be another clip: goals are the last frames
+    np.testing.assert_allclose(clips[0].goal, clips[0].joints[-1, [0, 20, 21, 10, 11]])
+
+
+def walked_clip(walker: StraightLineWalker, scene: np.ndarray, heading: float) -> EvalClip:
+    """A 3 s clip recorded from the walker's gait: start at (1, 1), 2 m along ``heading``; the
+    scene ``[100, 100, 50]`` at 4 cm from the origin (a 4 m x 4 m x 2 m room)."""
+    start = np.array([1.0, 1.0])
+    goal = start + 2.0 * np.array([math.cos(heading), math.sin(heading)])
+    joints, _ = walker.frames(start, goal)
+    reach = int(np.argmin(np.linalg.norm(joints[:, 0, :2] - goal, axis=1)))
+    frames = np.repeat(joints[: reach + 1], 3, axis=0)[: 91]  # 30 FPS, held at the end
+    frames = np.concatenate([frames, np.repeat(frames[-1:], 91 - len(frames), axis=0)])
+    return EvalClip(store="", sequence_id="walk", corpus="constructed", start=0, joints=frames,
+                    poses=np.zeros((91, 52, 3), np.float32), trans=np.zeros((91, 3), np.float32),
+                    foot_rest=np.array([0.0746, 0.0746, 0.0165, 0.0165]), scene=scene, origin=(0.0, 0.0, 0.0),
+                    unit=0.04)
+
+
+def test_straight_line_reaches_open_goals_and_penetrates_cramped_ones(walker):
+    open_room = np.zeros((100, 100, 50), bool)  # free; below the floor z = 0 is outside, hence solid
+    cramped = open_room.copy()
+    cramped[:, 45:55, :] = True  # a wall across the room at y = 1.8 .. 2.2 m
+    heading = math.radians(70)  # towards (1.68, 2.88): through the wall
+    clips = [walked_clip(walker, open_room, heading), walked_clip(walker, cramped, heading)]
+    run = walker.run(clips)
+    m = score(run, clips)
+    assert m["reached"][0] and m["dt"][0] < 10.0 and run.penetration[0].max() == 0
+    assert run.penetration[1].max() > 200  # the whole body inside the wall for a few steps
+    assert m["pen"][1] > 10 * m["pen"][0] + 10
+    # it ignores occupancy: the same root path in both rooms
+    np.testing.assert_allclose(run.joints[0], run.joints[1])
