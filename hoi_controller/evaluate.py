@@ -125,9 +125,12 @@ def pose_vertices(body, poses: np.ndarray, trans: np.ndarray) -> np.ndarray:
 
     full = np.zeros((poses.shape[0], NUM_POSE_JOINTS, 3), np.float32)
     full[:, : poses.shape[1]] = poses
-    seq = MotionSequence(poses=full, trans=trans, betas=np.zeros(0), gender="neutral", fps=CONTROLLER_FPS,
-                         family="smplh", source="hoi-eval")
-    return body.pose(seq, 0, seq.num_frames).vertices
+    seq = MotionSequence(poses=np.zeros_like(full[:2]), trans=np.zeros((2, 3), np.float32), betas=np.zeros(0),
+                         gender="neutral", fps=CONTROLLER_FPS, family="smplh", source="hoi-eval")
+    # generated frames are posed as they are: a poor model's root may jump further than a
+    # captured source may (MotionSequence's input checks), and its PEN must still be measured
+    seq.poses, seq.trans = full, np.asarray(trans, np.float32)
+    return body.pose(seq, 0, full.shape[0]).vertices
 
 
 # --- the methods: each returns 10 FPS joints [N, S, 22, 3], lengths [N] and penetration [N, S] ---------
@@ -225,8 +228,8 @@ def model_run(policy, clips: list[EvalClip], body, seconds: float = GENERATE_SEC
     """The controller on all ``clips`` at once (one rollout engine, each clip in its own scene)."""
     from hoi_controller.rollout import RolloutEngine
     from hoi_controller.starts import AgentStart, start_from_sequence
-    from mob_builder.scene import StaticScene
     from mob_builder.grid import VoxelGrid
+    from mob_builder.scene import StaticScene
 
     engine = RolloutEngine(policy, device=device, seed=seed)
     for c in clips:
@@ -251,14 +254,6 @@ def score(run: Run, clips: list[EvalClip]) -> dict[str, np.ndarray]:
 
 
 # --- the command ---------------------------------------------------------------------------------
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _json_values(metrics: dict[str, np.ndarray], n: int) -> list[dict]:

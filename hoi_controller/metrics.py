@@ -26,7 +26,7 @@ Definitions (paper section 4.1; where the paper is silent the choice is stated):
 * **ERP** (m): edit distance with real penalty (Chen and Ng 2004) between generated and GT
   end-effector trajectories, each expressed relative to the clip's start root position (the gap
   element is that start point), averaged over the 5 end effectors. Generated trajectories are
-  cut after their closest approach to the goal (what comes after is standing at the goal or
+  cut after their (last) closest approach to the goal (what comes after is standing at the goal or
   wandering off, which the GT clip, ending at its goal, does not have; the GT scores 0).
   Reference only (not "lower is better").
 
@@ -210,7 +210,8 @@ def clip_metrics(joints: np.ndarray, fps: float, lengths: np.ndarray, targets: n
     reach = first_reach(distance, penetration, lengths)
     reached = reach >= 0
     start = joints[:, 0, 0]  # start root position [N, 3]
-    closest = np.where(_valid(lengths, distance.shape[1]), distance, np.inf).argmin(axis=1)
+    masked = np.where(_valid(lengths, distance.shape[1]), distance, np.inf)
+    closest = distance.shape[1] - 1 - masked[:, ::-1].argmin(axis=1)  # the last frame of the closest approach
     cut = closest + 1
     stride = max(int(round(gt_fps / fps)), 1)
     gt = np.asarray(gt_joints, np.float64)[:, ::stride]

@@ -5,6 +5,9 @@ the resolved config, the feature-layout version and the normalisation statistics
 generation needs no store. The file is read with ``torch.load(weights_only=True)`` (never
 code) through :func:`hoi_controller.train.load_checkpoint`, which checks the checkpoint format
 and the feature layout; every problem becomes one :class:`PolicyError` naming the file.
+A ``.safetensors`` weights file (:mod:`hoi_controller.zoo.weights`) or a zoo name (``demo-tiny``,
+:mod:`hoi_controller.zoo`: sha256-verified, downloaded first when not local) loads the same way,
+with no pickle at all.
 """
 
 from __future__ import annotations
@@ -54,20 +57,56 @@ def file_sha256(path: Path) -> str:
 
 
 def load_policy(source: str | Path, device: str | torch.device = "cpu") -> Policy:
-    """The policy of a training checkpoint at ``source``, on ``device`` (eval mode, no grad).
+    """The policy at ``source``, on ``device`` (eval mode, no grad): a training checkpoint
+    (``.pt``), a weights file (``.safetensors``, :mod:`hoi_controller.zoo.weights`) or the name
+    of a zoo model (``demo-tiny``: its verified weights, downloaded first when not local).
 
     Raises :class:`PolicyError` (naming the file) for a missing or oversized file, a file that
-    is not a readable hoi-train checkpoint, one of another feature layout, or one whose config
-    or weights do not make a controller.
+    is not a readable hoi-train checkpoint or weights file, one of another feature layout, or
+    one whose config or weights do not make a controller; a zoo name whose weights fail their
+    sha256 check raises the zoo's error as a :class:`PolicyError`.
     """
-    from hoi_controller.train import TrainingError, load_checkpoint
-
     path = Path(source)
+    name = None
+    if not path.exists():
+        from hoi_controller import zoo
+
+        if zoo.is_zoo_name(str(source)):
+            name = str(source)
+            try:
+                path = zoo.resolve(name)
+            except MobError as exc:
+                raise PolicyError(str(exc)) from None
     if not path.is_file():
-        raise PolicyError(f"{path}: no such checkpoint file")
+        raise PolicyError(f"{path}: no such checkpoint file (nor a zoo model; `hoi-zoo list` names them)")
     size = path.stat().st_size
     if size > MAX_CHECKPOINT_BYTES:
         raise PolicyError(f"{path}: {size:,} bytes, over the {MAX_CHECKPOINT_BYTES:,}-byte limit for a checkpoint")
+    controller, config = _from_weights(path) if path.suffix == ".safetensors" else _from_checkpoint(path)
+    try:
+        controller = controller.to(device).eval()
+    except (RuntimeError, AssertionError) as exc:
+        raise PolicyError(f"{path}: cannot move the controller to {device}: {exc}") from None
+    for p in controller.parameters():
+        p.requires_grad_(False)
+    return Policy(controller=controller, config=config, source=name or str(path), sha256=file_sha256(path))
+
+
+def _from_weights(path: Path) -> tuple[Controller, Config]:
+    """A safetensors weights file: parsed, never unpickled."""
+    from hoi_controller.zoo.weights import WeightsError, build_controller, read_weights
+
+    try:
+        weights = read_weights(path)
+        return build_controller(weights.state, weights.config, str(path)), weights.config
+    except WeightsError as exc:
+        raise PolicyError(str(exc)) from None
+
+
+def _from_checkpoint(path: Path) -> tuple[Controller, Config]:
+    """A training checkpoint, read with ``weights_only=True``."""
+    from hoi_controller.train import TrainingError, load_checkpoint
+
     try:
         payload = load_checkpoint(path)
     except TrainingError as exc:
@@ -82,10 +121,4 @@ def load_policy(source: str | Path, device: str | torch.device = "cpu") -> Polic
     except (RuntimeError, ValueError, KeyError, TypeError) as exc:
         first = (str(exc).strip().splitlines() or [""])[0]
         raise PolicyError(f"{path}: its weights do not fit its config ({type(exc).__name__}: {first})") from None
-    try:
-        controller = controller.to(device).eval()
-    except (RuntimeError, AssertionError) as exc:
-        raise PolicyError(f"{path}: cannot move the controller to {device}: {exc}") from None
-    for p in controller.parameters():
-        p.requires_grad_(False)
-    return Policy(controller=controller, config=config, source=str(path), sha256=file_sha256(path))
+    return controller, config

@@ -63,3 +63,46 @@ def test_straight_line_reaches_open_goals_and_penetrates_cramped_ones(walker):
     assert m["pen"][1] > 10 * m["pen"][0] + 10
     # it ignores occupancy: the same root path in both rooms
     np.testing.assert_allclose(run.joints[0], run.joints[1])
+
+
+def test_hoi_eval_writes_the_report_resumes_and_registers(demo_store, tmp_path, monkeypatch):
+    import json
+
+    import torch
+    from typer.testing import CliRunner
+
+    from hoi_controller import zoo
+    from hoi_controller.cli_eval import app
+    from hoi_controller.config import PRESETS
+    from hoi_controller.model import Controller
+    from hoi_controller.policy import file_sha256
+    from hoi_controller.zoo.weights import write_weights
+
+    torch.manual_seed(0)  # an untrained tiny controller: the plumbing, not the figures
+    weights = write_weights(tmp_path / "tiny.safetensors", Controller(PRESETS["tiny"].model).state_dict(),
+                            PRESETS["tiny"])
+    out = tmp_path / "report"
+    args = ["--checkpoint", str(weights), "--shards", str(demo_store), "--split", "train", "--clips", "2",
+            "--seconds", "1", "--batch-size", "1", "--methods", "gt,model", "--no-plots", "--no-progress",
+            "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["checkpoint"]["sha256"] == file_sha256(weights)
+    assert report["clips"] == 2 and set(report["rows"]) == {"gt", "model"}
+    assert len(report["per_clip"]["model"]) == 2 and report["stores"][0]["content_hash"]
+    assert "| GT | 100.00 | 0.00 |" in (out / "table.md").read_text()
+    batches = sorted((out / "batches").rglob("batch-*.json"))
+    assert len(batches) == 2
+    stamps = [b.stat().st_mtime_ns for b in batches]
+    again = CliRunner().invoke(app, args)  # resumed: every batch is already there
+    assert again.exit_code == 0 and [b.stat().st_mtime_ns for b in batches] == stamps
+    assert json.loads((out / "metrics.json").read_text())["rows"] == report["rows"]
+
+    registry = tmp_path / "zoo" / "registry.json"
+    monkeypatch.setenv("HOI_ZOO_REGISTRY", str(registry))
+    item = zoo.register(weights, out, "plumbing")
+    assert item["metrics"] == report["rows"] and item["eval"]["checkpoint_sha256"] == file_sha256(weights)
+
+    refused = CliRunner().invoke(app, ["--checkpoint", str(tmp_path / "none.pt"), "--shards", str(demo_store)])
+    assert refused.exit_code == 2 and "none.pt" in refused.output

@@ -8,7 +8,8 @@ including those inside functions):
   ``conventions``, ``errors``, ``rotations``, ``canonical`` and ``store`` (and the package's
   ``__version__``), plus what running a controller needs: ``scene`` (the scenes agents move
   in), ``motion``, ``grid``, ``body``, ``process`` (the body's foot rest heights), ``resample``
-  and ``corpora`` (reading start states from corpus files).
+  and ``corpora`` (reading start states from corpus files), and ``demo`` (the walk that
+  ``hoi-eval``'s straight-line baseline replays).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("mob_builder", "pipeline", "hoi_controller")
 CONTROLLER_MAY_USE = ("conventions", "errors", "rotations", "canonical", "store", "scene", "motion", "grid", "body",
-                      "corpora", "process", "resample")
+                      "corpora", "process", "resample", "demo")
 
 
 def imports(path: Path, package: str | None = None) -> list[tuple[int, str]]:

@@ -26,6 +26,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+from hoi_controller.policy import file_sha256 as sha256_file
 from hoi_controller.zoo.weights import WEIGHTS_SUFFIX, WeightsError, read_weights, write_weights
 from mob_builder.errors import MobError
 
@@ -80,14 +81,6 @@ def entry(name: str) -> dict:
     if name not in models:
         raise ZooError(f"no model {name!r} in the zoo ({registry_path()}); known: {', '.join(sorted(models)) or 'none'}")
     return models[name]
-
-
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(CHUNK), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def shipped_path(name: str, item: dict) -> Path | None:

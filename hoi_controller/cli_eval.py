@@ -1,0 +1,75 @@
+"""``hoi-eval``: the paper's goal-reaching metrics (Table 1) of a checkpoint or zoo model on MOB test clips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from mob_builder.errors import MobError
+
+app = typer.Typer(add_completion=False, pretty_exceptions_show_locals=False)
+
+EXIT_CODES = """Exit status:
+  0   evaluated; OUT/metrics.json, OUT/table.md (and plots) written
+  1   evaluation failed (a store that cannot be read, no test clips)
+  2   usage error, or a checkpoint that is refused (missing, not a
+      checkpoint or weights file, pickled code, wrong feature layout,
+      a zoo model whose sha256 does not match)"""
+
+
+@app.command(epilog=EXIT_CODES)
+def evaluate(
+    shards: Annotated[list[str], typer.Option("--shards", help="MOB store(s) to take clips from; repeat for several.")],
+    checkpoint: Annotated[str | None, typer.Option(help="Training checkpoint (.pt), weights (.safetensors) or zoo name (hoi-zoo list).")] = None,
+    split: Annotated[str, typer.Option(help="Split whose sequences give the clips.")] = "test",
+    clips: Annotated[int | None, typer.Option(help="At most this many 3 s clips (in store and sequence order).")] = None,
+    out: Annotated[Path, typer.Option(help="Report folder (metrics.json, table.md, plots, finished batches).")] = Path("report"),
+    seconds: Annotated[float, typer.Option(help="Seconds generated per clip (paper: 10).")] = 10.0,
+    batch_size: Annotated[int, typer.Option(help="Clips rolled out at once.")] = 32,
+    seed: Annotated[int, typer.Option(help="Seed of the controller's noise (batch b uses its own stream).")] = 0,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    methods: Annotated[str, typer.Option(help="Comma-separated rows: gt, model, straight-line.")] = "gt,model,straight-line",
+    plots: Annotated[bool, typer.Option(help="Write success/corpus/path plots (needs matplotlib).")] = True,
+    progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
+) -> None:
+    """Each clip: start pose from its first frame, goal (root, wrists, feet) from its last,
+    SECONDS of generation in the clip's own scene; Suc, DT, Time, FS, PEN, ERP per clip and per
+    method in the paper's layout. Resumable: finished batches in OUT/batches are kept."""
+    import torch
+
+    from hoi_controller.evaluate import METHODS, EvalError, markdown_table
+    from hoi_controller.evaluate import evaluate as run
+    from hoi_controller.policy import PolicyError
+
+    chosen = tuple(m.strip() for m in methods.split(",") if m.strip())
+    unknown = [m for m in chosen if m not in METHODS]
+    if unknown or not chosen:
+        typer.secho(f"error: --methods {methods!r}: choose from {', '.join(METHODS)}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    if batch_size < 1 or seconds <= 0:
+        typer.secho("error: --batch-size and --seconds must be positive", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        report = run(checkpoint, shards, out, split=split, clips=clips, batch_size=batch_size, seconds=seconds,
+                     seed=seed, device=device, methods=chosen, progress=progress, plots=plots, log=typer.echo)
+    except (PolicyError, EvalError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2 if isinstance(exc, PolicyError) or "--checkpoint" in str(exc) else 1) from None
+    except MobError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(1) from None
+    name = Path(checkpoint).stem if checkpoint else ""
+    typer.echo(markdown_table(report, name))
+    typer.echo(f"report: {out / 'metrics.json'}")
+
+
+def main() -> None:  # pragma: no cover - console entry point
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
