@@ -71,6 +71,19 @@ class EvalClip:
     scene: np.ndarray = field(repr=False)
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
     unit: float = 0.04
+    #: joints and body poses ``[2, 22, 3]`` of the two 10 FPS steps before the start (frames
+    #: ``start - 6``, ``start - 3``, clamped at 0: a clip at a sequence's start starts still)
+    before_joints: np.ndarray | None = None
+    before_poses: np.ndarray | None = None
+
+    def agent_start(self):
+        """The clip's start as a one-agent :class:`~hoi_controller.starts.AgentStart`."""
+        from hoi_controller.starts import AgentStart
+
+        joints = self.before_joints if self.before_joints is not None else np.repeat(self.joints[:1], 2, axis=0)
+        poses = self.before_poses if self.before_poses is not None else np.repeat(self.poses[:1, :22], 2, axis=0)
+        return AgentStart(self.joints[None, 0], self.poses[None, 0, :22], joints[None, 1], poses[None, 1],
+                          joints[None, 0], poses[None, 0], self.foot_rest[None])
 
     @property
     def name(self) -> str:
@@ -82,16 +95,17 @@ class EvalClip:
         return self.joints[-1, list(GOAL_JOINTS)].astype(np.float64)
 
 
-def eval_clips(stores: list[str], split: str = "test", clip_seconds: float = CLIP_SECONDS,
+def eval_clips(stores: list, split: str = "test", clip_seconds: float = CLIP_SECONDS,
                max_clips: int | None = None) -> list[EvalClip]:
-    """The clips of every ``split`` sequence of ``stores``, in store and id order."""
+    """The clips of every ``split`` sequence of ``stores`` (paths or open ``MobStore``), in store and id order."""
     from mob_builder.store.reader import MobStore
 
     frames = int(round(clip_seconds * TARGET_FPS)) + 1
     clips: list[EvalClip] = []
     for path in stores:
         try:
-            store = MobStore(str(path))
+            store = path if isinstance(path, MobStore) else MobStore(str(path))
+            path = store.path
             table = store.table
         except MobError as exc:
             raise EvalError(f"{path}: cannot read the store ({exc})") from None
@@ -102,11 +116,14 @@ def eval_clips(stores: list[str], split: str = "test", clip_seconds: float = CLI
             seq = store.read(str(table["shard"][i]), int(table["row"][i]))
             for start in range(0, seq.joints.shape[0] - frames + 1, frames - 1):
                 part = slice(start, start + frames)
+                before = [max(start - 2 * STRIDE, 0), max(start - STRIDE, 0)]
                 clips.append(EvalClip(
                     store=str(path), sequence_id=str(table["sequence_id"][i]), corpus=str(table["corpus"][i]),
                     start=start, joints=seq.joints[part].astype(np.float64), poses=seq.poses[part],
                     trans=seq.trans[part], foot_rest=np.asarray(seq.row["foot_rest_height"], np.float64),
-                    scene=seq.scene, origin=tuple(float(v) for v in seq.grid.origin), unit=float(seq.grid.unit)))
+                    scene=seq.scene, origin=tuple(float(v) for v in seq.grid.origin), unit=float(seq.grid.unit),
+                    before_joints=seq.joints[before].astype(np.float64),
+                    before_poses=seq.poses[before, :22].astype(np.float64)))
                 if max_clips is not None and len(clips) >= max_clips:
                     return clips
     return clips
@@ -227,15 +244,17 @@ def model_run(policy, clips: list[EvalClip], body, seconds: float = GENERATE_SEC
               device=None, progress: bool = False) -> Run:
     """The controller on all ``clips`` at once (one rollout engine, each clip in its own scene)."""
     from hoi_controller.rollout import RolloutEngine
-    from hoi_controller.starts import AgentStart, start_from_sequence
     from mob_builder.grid import VoxelGrid
     from mob_builder.scene import StaticScene
 
     engine = RolloutEngine(policy, device=device, seed=seed)
+    scenes: dict[str, StaticScene] = {}
     for c in clips:
-        start = start_from_sequence(c.store, c.sequence_id, frame=c.start)
-        scene = StaticScene(c.scene, VoxelGrid(c.origin, c.unit, tuple(c.scene.shape)), name=c.sequence_id)
-        ids = engine.add_agents(AgentStart.cat([start]), scene)
+        scene = scenes.get(c.sequence_id)
+        if scene is None:  # clips of one sequence share its scene
+            grid = VoxelGrid(c.origin, c.unit, tuple(c.scene.shape))
+            scene = scenes[c.sequence_id] = StaticScene(c.scene, grid, name=c.sequence_id)
+        ids = engine.add_agents(c.agent_start(), scene)
         engine.set_goal(ids, torch.as_tensor(c.goal[None]), torch.ones(1, 5, dtype=torch.bool), radius=SUCCESS_RADIUS)
     trajectory = engine.run(seconds, progress=progress)
     joints = np.asarray(trajectory.joints, np.float64)
@@ -283,16 +302,19 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
         from hoi_controller.policy import load_policy
 
         policy = load_policy(checkpoint, device=device or "cpu")
-    selected = eval_clips(stores, split, max_clips=clips)
+    from mob_builder.store.reader import MobStore
+
+    opened, store_records = [], []
+    for path in stores:  # each store opened once: its table is read once
+        try:
+            opened.append(MobStore(str(path)))
+            store_records.append({"store": str(path), **content_hash(opened[-1])})
+        except MobError as exc:
+            raise EvalError(f"{path}: cannot read the store ({exc})") from None
+    selected = eval_clips(opened, split, max_clips=clips)
     if not selected:
         raise EvalError(f"no {split} clips of {CLIP_SECONDS:g} s in {', '.join(map(str, stores))}")
     body = load_body_model(body_model, model_dir)
-    store_records = []
-    for path in stores:
-        try:
-            store_records.append({"store": str(path), **content_hash(str(path))})
-        except MobError as exc:
-            raise EvalError(f"{path}: cannot read the store ({exc})") from None
     settings = {"checkpoint_sha256": policy.sha256 if policy else None, "stores": store_records, "split": split,
                 "clips": len(selected), "batch_size": batch_size, "seconds": seconds, "seed": seed,
                 "methods": list(methods), "body_model": body_model}

@@ -123,7 +123,11 @@ class MobStore:
 
     def read(self, shard: str, row: int) -> StoredSequence:
         """Motion, joints and scene volume of sequence ``row`` of ``shard``."""
-        table = self.sequence_table(shard)
+        # a committed shard never changes: its table is read once per open store, not per sequence
+        tables = self.__dict__.setdefault("_read_tables", {})
+        table = tables.get(shard)
+        if table is None:
+            table = tables[shard] = self.sequence_table(shard)
         info = {c: table[c][row] for c in table}
         group = self.shard(shard)
         rows = frame_rows(table, row)

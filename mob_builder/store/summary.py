@@ -104,14 +104,14 @@ def format_summary(summary: dict, failures: bool = False) -> str:
     return "\n".join(lines)
 
 
-def content_hash(path: str) -> dict:
-    """What a model was trained or evaluated on, as a fingerprint of the store at ``path``:
+def content_hash(path) -> dict:
+    """What a model was trained or evaluated on, as a fingerprint of the store at ``path`` (or an open ``MobStore``):
     ``content_hash`` (sha256 over the schema version and every sequence's id, source sha256,
     split and frame count, in id order: the same sequences give the same hash whatever the
     sharding), and ``sequences`` / ``train`` / ``test`` counts."""
     import hashlib
 
-    store = MobStore(path)
+    store = path if isinstance(path, MobStore) else MobStore(path)
     table = store.table
     rows = sorted(zip(map(str, table["sequence_id"]), map(str, table["source_sha256"]), map(str, table["split"]),
                       (int(n) for n in table["frame_count"])))
