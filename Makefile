@@ -7,7 +7,7 @@ DEMO_DIR ?= demo_corpus
 DEMO_N ?= 24
 WORKERS ?= 2
 
-.PHONY: install mob test bench clean
+.PHONY: install mob test bench clean zoo-demo
 
 $(BIN)/.installed: pyproject.toml constraints-cpu.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,6 +30,23 @@ endif
 	$(BIN)/mob-builder validate $(STORE)
 	$(BIN)/mob-builder info $(STORE)
 
+# demo-tiny, the zoo's shipped entry: the tiny config trained on the demo store on CPU, evaluated on
+# its test split, registered (hoi_controller/zoo/registry.json + weights/demo-tiny.safetensors).
+ZOO_STORE ?= demo.zarr
+ZOO_RUN ?= runs/demo-tiny
+ZOO_ITERATIONS ?= 100
+ZOO_BATCH ?= 16
+ZOO_CHECKPOINT = $(ZOO_RUN)/checkpoints/step-$(shell printf %07d $(ZOO_ITERATIONS)).pt
+zoo-demo: install
+	$(BIN)/mob-builder demo-corpus $(DEMO_DIR) --n $(DEMO_N) --seed 0
+	$(BIN)/mob-builder ingest $(DEMO_DIR) --corpus amass --out $(ZOO_STORE) --workers $(WORKERS)
+	$(BIN)/mob-builder windows $(ZOO_STORE) --workers $(WORKERS)
+	$(BIN)/hoi-train --shards $(ZOO_STORE) --config tiny --set train.iterations=$(ZOO_ITERATIONS) --set train.batch_size=$(ZOO_BATCH) --out $(ZOO_RUN) --device cpu --no-tensorboard
+	$(BIN)/hoi-eval --checkpoint $(ZOO_CHECKPOINT) --shards $(ZOO_STORE) --split test --out $(ZOO_RUN)/eval --device cpu
+	$(BIN)/hoi-zoo register $(ZOO_CHECKPOINT) --eval $(ZOO_RUN)/eval --name demo-tiny \
+		--description "tiny config (d=64), $(ZOO_ITERATIONS) iterations of batch $(ZOO_BATCH) on the 24-motion demo store, CPU"
+	$(BIN)/hoi-zoo verify demo-tiny
+
 test: install
 	$(BIN)/python -m pytest -q
 
@@ -39,6 +56,7 @@ bench: install
 	$(BIN)/python bench/loader.py
 	$(BIN)/python bench/train_step.py
 	$(BIN)/python bench/chair_iou.py
+	$(BIN)/python bench/eval.py
 
 clean:
 	rm -rf $(STORE) $(DEMO_DIR) runs .pytest_cache
