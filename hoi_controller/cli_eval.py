@@ -32,6 +32,9 @@ def evaluate(
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     methods: Annotated[str, typer.Option(help="Comma-separated rows: gt, model, straight-line.")] = "gt,model,straight-line",
     plots: Annotated[bool, typer.Option(help="Write success/corpus/path plots (needs matplotlib).")] = True,
+    dynamic: Annotated[str | None, typer.Option(help="Also walk agents through a dynamic scene (preset or file, e.g. revolving-door): OUT/dynamic.json.")] = None,
+    dynamic_agents: Annotated[int, typer.Option(help="Agents in the dynamic-scene run.")] = 4,
+    dynamic_seconds: Annotated[float, typer.Option(help="Seconds of the dynamic-scene run.")] = 20.0,
     progress: Annotated[bool, typer.Option(help="Show a progress bar.")] = True,
 ) -> None:
     """Each clip: start pose from its first frame, goal (root, wrists, feet) from its last,
@@ -47,6 +50,9 @@ def evaluate(
     unknown = [m for m in chosen if m not in METHODS]
     if unknown or not chosen:
         typer.secho(f"error: --methods {methods!r}: choose from {', '.join(METHODS)}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2)
+    if dynamic and not checkpoint:
+        typer.secho("error: --dynamic needs --checkpoint", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
     if batch_size < 1 or seconds <= 0:
         typer.secho("error: --batch-size and --seconds must be positive", fg=typer.colors.RED, err=True)
@@ -64,6 +70,22 @@ def evaluate(
         raise typer.Exit(1) from None
     name = Path(checkpoint).stem if checkpoint else ""
     typer.echo(markdown_table(report, name))
+    if dynamic:
+        import json
+
+        from hoi_controller.evaluate import dynamic_eval
+        from hoi_controller.policy import load_policy
+
+        try:
+            result = dynamic_eval(load_policy(checkpoint, device=device), dynamic, dynamic_agents, dynamic_seconds,
+                                  seed=seed, device=device, progress=progress)
+        except MobError as exc:
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(1) from None
+        (out / "dynamic.json").write_text(json.dumps(result, indent=1))
+        passing = "-" if result["time_to_pass"] is None else f"{result['time_to_pass']:.1f} s"
+        typer.echo(f"{dynamic}: pass-through {result['pass_rate']:.0f} % of {result['agents']} agents, "
+                   f"{result['collisions_per_s']:.2f} collisions/s, time to pass {passing}")
     typer.echo(f"report: {out / 'metrics.json'}")
 
 

@@ -454,3 +454,70 @@ def write_plots(report: dict, paths: dict[str, list], out: Path, log=print) -> l
     fig.savefig(written[-1], dpi=100)
     plt.close(fig)
     return written
+
+
+# --- the dynamic scene: walking through the revolving door ----------------------------------------
+
+#: Agents start this far before the door's axis (m, on -y, facing +y) and aim as far past it.
+DOOR_APPROACH = 3.0
+#: An agent has passed once its root is this far past the axis (m): beyond the doors' 1.5 m radius.
+DOOR_PASSED = 1.8
+#: A step is a collision when the body holds at least this many solid voxels (a graze of the
+#: floor by generated feet is not a collision with a door).
+COLLISION_VOXELS = 10
+
+
+def dynamic_eval(policy, scene_source: str = "revolving-door", agents: int = 4, seconds: float = 20.0,
+                 seed: int = 0, device=None, body=None, progress: bool = False) -> dict:
+    """Pass-through rate, collisions per second and time to pass for ``agents`` walking through a
+    dynamic scene (the paper's revolving door by default: radius 1.5 m, three 35 cm doors,
+    15 deg/s), all at once on one engine.
+
+    The agents stand spread over ``x in [-0.9, 0.9]`` m at ``y = -DOOR_APPROACH`` facing +y; the goal
+    is their root ``DOOR_APPROACH`` m past the axis. Collisions use the same body-vertex count as
+    PEN (:func:`~hoi_controller.metrics.body_penetration`) against the scene at each step's time.
+    A collision is counted when it starts (a step colliding after one that did not).
+    Returns ``{"agents", "seconds", "pass_rate" (%), "collisions_per_s", "time_to_pass" (s, mean
+    over agents that passed; None if none), "per_agent": [...]}``.
+    """
+    from hoi_controller.rollout import RolloutEngine
+    from hoi_controller.starts import standing_start
+    from mob_builder.body import load_body_model
+    from mob_builder.scene import load_scene_source
+
+    body = body or load_body_model("mannequin")
+    scene = load_scene_source(scene_source)
+    xs = np.linspace(-0.9, 0.9, agents) if agents > 1 else np.zeros(1)
+    start = standing_start(np.stack([xs, np.full(agents, -DOOR_APPROACH), np.zeros(agents)], axis=1), math.pi / 2)
+    engine = RolloutEngine(policy, device=device, seed=seed)
+    ids = engine.add_agents(start, scene)
+    targets = np.zeros((agents, 5, 3))
+    targets[:, 0] = np.stack([xs, np.full(agents, DOOR_APPROACH), start.joints[:, 0, 2].numpy()], axis=1)
+    mask = np.zeros((agents, 5), bool)
+    mask[:, 0] = True
+    engine.set_goal(ids, torch.as_tensor(targets), torch.as_tensor(mask), radius=SUCCESS_RADIUS)
+    trajectory = engine.run(seconds, progress=progress)
+    joints = np.asarray(trajectory.joints)
+    poses, trans, times = np.asarray(trajectory.poses), np.asarray(trajectory.trans), np.asarray(trajectory.t)
+    steps = joints.shape[1]
+    collisions = np.zeros((agents, steps), bool)
+    posed = [pose_vertices(body, poses[n], trans[n]) for n in range(agents)]
+    for s in range(steps):
+        volumes = scene.occupancy_at(float(times[0, s]))
+        verts = torch.from_numpy(np.ascontiguousarray(np.stack([p[s] for p in posed])))
+        counts = body_penetration(verts, volumes, torch.zeros(agents, dtype=torch.int64))
+        collisions[:, s] = counts.numpy() >= COLLISION_VOXELS
+    past = joints[:, :, 0, 1] > DOOR_PASSED
+    passed = past.any(axis=1)
+    first = np.where(passed, past.argmax(axis=1), -1)
+    per_agent = [{"x": float(xs[n]), "passed": bool(passed[n]),
+                  "time_to_pass": float(first[n] / CONTROLLER_FPS) if passed[n] else None,
+                  "collision_steps": int(collisions[n].sum())} for n in range(agents)]
+    duration = (steps - 1) / CONTROLLER_FPS
+    onsets = collisions[:, 1:] & ~collisions[:, :-1]  # a collision is counted once, when it starts
+    return {"scene": scene_source, "agents": agents, "seconds": duration,
+            "pass_rate": 100.0 * float(passed.mean()),
+            "collisions_per_s": float(onsets.sum() / agents / duration) if duration > 0 else 0.0,
+            "time_to_pass": float(np.mean([a["time_to_pass"] for a in per_agent if a["passed"]])) if passed.any()
+            else None,
+            "per_agent": per_agent}
