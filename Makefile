@@ -41,7 +41,7 @@ zoo-demo: install
 	$(BIN)/mob-builder demo-corpus $(DEMO_DIR) --n $(DEMO_N) --seed 0
 	$(BIN)/mob-builder ingest $(DEMO_DIR) --corpus amass --out $(ZOO_STORE) --workers $(WORKERS)
 	$(BIN)/mob-builder windows $(ZOO_STORE) --workers $(WORKERS)
-	$(BIN)/hoi-train --shards $(ZOO_STORE) --config tiny --set train.iterations=$(ZOO_ITERATIONS) --set train.batch_size=$(ZOO_BATCH) --out $(ZOO_RUN) --device cpu --no-tensorboard
+	$(BIN)/hoi-train --shards $(ZOO_STORE) --config tiny --set train.iterations=$(ZOO_ITERATIONS) --set train.batch_size=$(ZOO_BATCH) --set train.log_every=10 --out $(ZOO_RUN) --device cpu --no-tensorboard
 	$(BIN)/hoi-eval --checkpoint $(ZOO_CHECKPOINT) --shards $(ZOO_STORE) --split test --out $(ZOO_RUN)/eval --device cpu
 	$(BIN)/hoi-zoo register $(ZOO_CHECKPOINT) --eval $(ZOO_RUN)/eval --name demo-tiny \
 		--description "tiny config (d=64), $(ZOO_ITERATIONS) iterations of batch $(ZOO_BATCH) on the 24-motion demo store, CPU"

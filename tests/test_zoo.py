@@ -72,7 +72,7 @@ def test_register_verify_list_show(private_zoo, weights_file, tmp_path):
     assert item["config"]["model"]["d_model"] == PRESETS["tiny"].model.d_model
     assert runner.invoke(app, ["verify", "t1"]).exit_code == 0
     listed = runner.invoke(app, ["list"])
-    assert "t1" in listed.output and "Suc % 50.00" in listed.output
+    assert "t1" in listed.output and "Suc % 50.00" in listed.output and "Time s 1.20" in listed.output
     assert json.loads(runner.invoke(app, ["show", "t1"]).output)["sha256"] == item["sha256"]
     unknown = runner.invoke(app, ["show", "nope"])
     assert unknown.exit_code == 1 and "no model 'nope'" in unknown.output and "t1" in unknown.output
@@ -158,3 +158,18 @@ def test_pickled_payloads_are_refused_without_running(private_zoo, tmp_path):
     with pytest.raises(WeightsError, match="not a readable safetensors"):
         read_weights(disguised)
     assert not marker.exists()
+
+
+def test_shipped_demo_tiny_verifies_and_loads_by_name(monkeypatch):
+    """``make zoo-demo``'s entry: in the repo, sha256 as registered, metrics from its report."""
+    monkeypatch.delenv("HOI_ZOO_REGISTRY", raising=False)
+    from hoi_controller.policy import load_policy
+
+    item = zoo.entry("demo-tiny")
+    assert zoo.verify("demo-tiny").stat().st_size == item["bytes"] < 10_000_000
+    policy = load_policy("demo-tiny")
+    assert policy.source == "demo-tiny" and policy.sha256 == item["sha256"]
+    assert policy.config.model.d_model == item["config"]["model"]["d_model"]
+    assert item["metrics"]["gt"]["suc"] == 100.0 and item["metrics"]["gt"]["pen"] == 0.0
+    assert item["eval"]["split"] == "test" and item["eval"]["clips"] > 0
+    assert item["trained"]["stores"][0]["test"] >= 3  # trained on a store that holds a test split out

@@ -26,7 +26,8 @@ def _row(metrics: dict) -> str:
     from hoi_controller.metrics import TABLE_COLUMNS
 
     model = metrics.get("model", {})
-    return " ".join(f"{label} {model.get(key, float('nan')):.2f}" for key, label in TABLE_COLUMNS)
+    return " ".join(f"{label} {'-' if model.get(key) is None else format(model[key], '.2f')}"
+                    for key, label in TABLE_COLUMNS)
 
 
 @app.command("list")

@@ -61,6 +61,7 @@ def write_weights(path: str | os.PathLike, state: dict[str, torch.Tensor], confi
             "trained": json.dumps(trained or {}, sort_keys=True, default=str)}
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata=meta)
+    os.chmod(tmp, 0o644)  # shipped and shared: readable by all, like any other package file
     os.replace(tmp, path)
     return path
 
