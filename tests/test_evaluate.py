@@ -106,3 +106,15 @@ def test_hoi_eval_writes_the_report_resumes_and_registers(demo_store, tmp_path, 
 
     refused = CliRunner().invoke(app, ["--checkpoint", str(tmp_path / "none.pt"), "--shards", str(demo_store)])
     assert refused.exit_code == 2 and "none.pt" in refused.output
+
+
+def test_revolving_door_run_reports_passage_and_collisions(body):
+    from hoi_controller.evaluate import dynamic_eval
+    from hoi_controller.policy import load_policy
+
+    result = dynamic_eval(load_policy("demo-tiny"), "revolving-door", agents=2, seconds=0.5, body=body)
+    assert result["seconds"] == pytest.approx(0.5) and result["agents"] == 2
+    # 3 m before the door's axis, nobody gets 1.8 m past it in half a second
+    assert result["pass_rate"] == 0.0 and result["time_to_pass"] is None
+    assert all(0 <= a["collision_steps"] <= 6 for a in result["per_agent"])
+    assert result["collisions_per_s"] <= 2 * 3 / 0.5 / 2  # at most one onset every other step
