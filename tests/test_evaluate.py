@@ -1,0 +1,120 @@
+"""hoi-eval: the GT row is exact on MOB clips; the straight-line baseline reaches open goals and
+walks through solid in cramped ones."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hoi_controller.evaluate import EvalClip, StraightLineWalker, eval_clips, ground_truth, score
+
+
+@pytest.fixture(scope="module")
+def body():
+    from mob_builder.body import load_body_model
+
+    return load_body_model("mannequin")
+
+
+@pytest.fixture(scope="module")
+def walker(body):
+    return StraightLineWalker(body, seconds=4.0)
+
+
+def test_gt_row_is_exact_on_mob_clips(demo_store, body):
+    clips = eval_clips([str(demo_store)], split="train", max_clips=2)  # the 4-motion store holds no test split
+    assert len(clips) == 2 and all(c.joints.shape[0] == 91 for c in clips)
+    run = ground_truth(clips, body)
+    m = score(run, clips)
+    assert m["reached"].all()
+    assert np.all(m["dt"] == 0.0) and np.all(run.penetration == 0) and np.all(m["pen"] == 0.0)
+    assert np.all(m["erp"] == 0.0)  # a clip against itself
+    # the same clips one frame later would be another clip: goals are the last frames
+    np.testing.assert_allclose(clips[0].goal, clips[0].joints[-1, [0, 20, 21, 10, 11]])
+
+
+def walked_clip(walker: StraightLineWalker, scene: np.ndarray, heading: float) -> EvalClip:
+    """A 3 s clip recorded from the walker's gait: start at (1, 1), 2 m along ``heading``; the
+    scene ``[100, 100, 50]`` at 4 cm from the origin (a 4 m x 4 m x 2 m room)."""
+    start = np.array([1.0, 1.0])
+    goal = start + 2.0 * np.array([math.cos(heading), math.sin(heading)])
+    joints, _ = walker.frames(start, goal)
+    reach = int(np.argmin(np.linalg.norm(joints[:, 0, :2] - goal, axis=1)))
+    frames = np.repeat(joints[: reach + 1], 3, axis=0)[: 91]  # 30 FPS, held at the end
+    frames = np.concatenate([frames, np.repeat(frames[-1:], 91 - len(frames), axis=0)])
+    return EvalClip(store="", sequence_id="walk", corpus="constructed", start=0, joints=frames,
+                    poses=np.zeros((91, 52, 3), np.float32), trans=np.zeros((91, 3), np.float32),
+                    foot_rest=np.array([0.0746, 0.0746, 0.0165, 0.0165]), scene=scene, origin=(0.0, 0.0, 0.0),
+                    unit=0.04)
+
+
+def test_straight_line_reaches_open_goals_and_penetrates_cramped_ones(walker):
+    open_room = np.zeros((100, 100, 50), bool)  # free; below the floor z = 0 is outside, hence solid
+    cramped = open_room.copy()
+    cramped[:, 45:55, :] = True  # a wall across the room at y = 1.8 .. 2.2 m
+    heading = math.radians(70)  # towards (1.68, 2.88): through the wall
+    clips = [walked_clip(walker, open_room, heading), walked_clip(walker, cramped, heading)]
+    run = walker.run(clips)
+    m = score(run, clips)
+    assert m["reached"][0] and m["dt"][0] < 10.0 and run.penetration[0].max() == 0
+    assert run.penetration[1].max() > 200  # the whole body inside the wall for a few steps
+    assert m["pen"][1] > 10 * m["pen"][0] + 10
+    # it ignores occupancy: the same root path in both rooms
+    np.testing.assert_allclose(run.joints[0], run.joints[1])
+
+
+def test_hoi_eval_writes_the_report_resumes_and_registers(demo_store, tmp_path, monkeypatch):
+    import json
+
+    import torch
+    from typer.testing import CliRunner
+
+    from hoi_controller import zoo
+    from hoi_controller.cli_eval import app
+    from hoi_controller.config import PRESETS
+    from hoi_controller.model import Controller
+    from hoi_controller.policy import file_sha256
+    from hoi_controller.zoo.weights import write_weights
+
+    torch.manual_seed(0)  # an untrained tiny controller: the plumbing, not the figures
+    weights = write_weights(tmp_path / "tiny.safetensors", Controller(PRESETS["tiny"].model).state_dict(),
+                            PRESETS["tiny"])
+    out = tmp_path / "report"
+    args = ["--checkpoint", str(weights), "--shards", str(demo_store), "--split", "train", "--clips", "2",
+            "--seconds", "1", "--batch-size", "1", "--methods", "gt,model", "--no-plots", "--no-progress",
+            "--out", str(out)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["checkpoint"]["sha256"] == file_sha256(weights)
+    assert report["clips"] == 2 and set(report["rows"]) == {"gt", "model"}
+    assert len(report["per_clip"]["model"]) == 2 and report["stores"][0]["content_hash"]
+    assert "| GT | 100.00 | 0.00 |" in (out / "table.md").read_text()
+    batches = sorted((out / "batches").rglob("batch-*.json"))
+    assert len(batches) == 2
+    stamps = [b.stat().st_mtime_ns for b in batches]
+    again = CliRunner().invoke(app, args)  # resumed: every batch is already there
+    assert again.exit_code == 0 and [b.stat().st_mtime_ns for b in batches] == stamps
+    assert json.loads((out / "metrics.json").read_text())["rows"] == report["rows"]
+
+    registry = tmp_path / "zoo" / "registry.json"
+    monkeypatch.setenv("HOI_ZOO_REGISTRY", str(registry))
+    item = zoo.register(weights, out, "plumbing")
+    assert item["metrics"] == report["rows"] and item["eval"]["checkpoint_sha256"] == file_sha256(weights)
+
+    refused = CliRunner().invoke(app, ["--checkpoint", str(tmp_path / "none.pt"), "--shards", str(demo_store)])
+    assert refused.exit_code == 2 and "none.pt" in refused.output
+
+
+def test_revolving_door_run_reports_passage_and_collisions(body):
+    from hoi_controller.evaluate import dynamic_eval
+    from hoi_controller.policy import load_policy
+
+    result = dynamic_eval(load_policy("demo-tiny"), "revolving-door", agents=2, seconds=0.5, body=body)
+    assert result["seconds"] == pytest.approx(0.5) and result["agents"] == 2
+    # 3 m before the door's axis, nobody gets 1.8 m past it in half a second
+    assert result["pass_rate"] == 0.0 and result["time_to_pass"] is None
+    assert all(0 <= a["collision_steps"] <= 6 for a in result["per_agent"])
+    assert result["collisions_per_s"] <= 2 * 3 / 0.5 / 2  # at most one onset every other step
