@@ -8,8 +8,10 @@ from pathlib import Path
 
 from mob_builder.errors import ManifestError, MobError, StoreBusyError, StoreWriteError
 from mob_builder.manifest import corpus_manifests, load_build_manifest
+from mob_builder.store.location import is_url, store_location
 from mob_builder.store.lock import StoreLock
 from mob_builder.store.reader import MobStore
+from pipeline.cluster import check_workers_reach
 from pipeline.ingest import IngestSummary, ingest
 from pipeline.options import BuildOptions, resolve
 
@@ -61,7 +63,9 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
     data_root = Path(data_root).expanduser().resolve()
     if not data_root.is_dir():
         raise MobError(f"--data-root {data_root}: no such folder")
-    out = str(out or manifest.store)
+    out = store_location(out or manifest.store)
+    check_workers_reach(out, options.workers, options.scheduler)
+    so = options.storage_options
     selected = manifest.corpora
     if only:
         unknown = set(only) - {e.name for e in manifest.corpora}
@@ -73,7 +77,7 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
                                   body=options.body(manifest.body_model), test_fraction=manifest.test_fraction)
     except MobError as exc:
         raise ManifestError(f"{manifest_path}: {exc}") from None
-    with StoreLock(out, f"mob-builder build {manifest_path}", options.lock_timeout):
+    with StoreLock(out, f"mob-builder build {manifest_path}", options.lock_timeout, storage_options=so):
         summary = BuildSummary(store=out)
         for entry in selected:
             info = corpora[entry.name]
@@ -93,9 +97,9 @@ def build(manifest_path: str | Path, data_root: str | Path, out: str | Path | No
             row.status = "built"
             row.found, row.ingested = result.files, result.ingested_files
             row.failed, row.skipped = len(result.failed), len(result.skipped)
-        if Path(out).exists() or "://" in out:
+        if is_url(out) or Path(out).exists():
             try:
-                store = MobStore(out)
+                store = MobStore(out, so)
             except MobError:
                 return summary
             table = store.table

@@ -69,25 +69,41 @@ def _fail(exc: Exception, code: int = USAGE_ERROR) -> typer.Exit:
     return typer.Exit(code)
 
 
-def _open_store(store: Path):
+def _open_store(store: str, storage_options: dict | None = None):
     """The store named on the command line, or a usage error (exit 2) naming it."""
     from mob_builder.store.reader import MobStore
 
     try:
-        return MobStore(str(store))
+        return MobStore(store, storage_options)
+    except MobError as exc:
+        raise _fail(exc) from None
+
+
+def _location(store: str, options: list[str] | None) -> tuple[str, dict | None]:
+    """A STORE / --out argument and its --storage-option pairs, checked: (location, options), or a
+    usage error (exit 2) for an unknown URL protocol or a malformed option."""
+    from mob_builder.store.location import parse_storage_options, store_location
+
+    try:
+        return store_location(store), parse_storage_options(options) or None
     except MobError as exc:
         raise _fail(exc) from None
 
 
 LockTimeout = Annotated[float, typer.Option(
     help="Seconds to wait while another writer holds the store's lock, showing who; 0 = refuse at once.")]
+StorageOption = Annotated[list[str] | None, typer.Option(
+    "--storage-option", metavar="KEY=VALUE",
+    help="fsspec option of a store given as a URL (repeatable; values as JSON where they parse, dotted keys nest: "
+         "client_kwargs.endpoint_url=http://host:9000, key=..., secret=...). Never printed or recorded.")]
+STORE_HELP = "a local path or an fsspec URL (file:///..., s3://bucket/mob.zarr, memory://mob.zarr)"
 
 
 @app.command()
 def ingest(
     source_dir: Annotated[Path, typer.Argument(help="Folder of one corpus's files, e.g. amass/ (searched recursively).")],
     corpus: Annotated[str | None, typer.Option(help="Corpus adapter; default: taken from the folder name.")] = None,
-    out: Annotated[Path, typer.Option(help="Store to create or extend (Zarr v3 folder).")] = Path("mob.zarr"),
+    out: Annotated[str, typer.Option(help=f"Store to create or extend: {STORE_HELP}.")] = "mob.zarr",
     workers: Annotated[int, typer.Option(help="LocalCluster worker processes; 0 = run in this process.")] = 2,
     scheduler: Annotated[str | None, typer.Option(help="Address of a running dask scheduler (tcp://host:8786) to use instead of a LocalCluster; workers must see the same paths.")] = None,
     unit: Annotated[float, typer.Option(help="Voxel edge in metres.")] = DEFAULT_UNIT,
@@ -104,6 +120,7 @@ def ingest(
     max_seconds: Annotated[float, typer.Option(help=MAX_SECONDS_HELP)] = MAX_SEQUENCE_SECONDS,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
+    storage_option: StorageOption = None,
 ) -> None:
     """Ingest one corpus folder into a store. Resumable: rerunning skips sources already stored.
 
@@ -116,12 +133,14 @@ def ingest(
     from pipeline.ingest import ingest as run_ingest
     from pipeline.options import BuildOptions
 
+    out, storage_options = _location(out, storage_option)
     try:
         options = BuildOptions(
             spec=VoxelSpec(unit=unit, padding=padding), body_model=body_model.value,
             model_dir=str(model_dir) if model_dir else None, shard_size=shard_size, test_fraction=test_fraction,
             mirror=mirror, max_seconds=max_seconds if max_seconds > 0 else None, retry_failed=retry_failed,
-            lock_timeout=lock_timeout, workers=workers, scheduler=scheduler, progress=progress)
+            lock_timeout=lock_timeout, workers=workers, scheduler=scheduler, progress=progress,
+            storage_options=storage_options)
         corpus_options = {k: v for k, v in (("up", source_up), ("fps", source_fps)) if v is not None}
         summary = run_ingest(source_dir, out, corpus, options, limit=limit, corpus_options=corpus_options)
     except (StoreBusyError, StoreWriteError) as exc:
@@ -144,7 +163,7 @@ def ingest(
 def build(
     manifest: Annotated[Path, typer.Argument(help="Build manifest, e.g. manifests/mob.yaml.")],
     data_root: Annotated[Path, typer.Option(help="Folder holding the corpora at the manifest's relative paths.", envvar="MOB_DATA_ROOT")],
-    out: Annotated[Path | None, typer.Option(help="Store to create or extend; default: the manifest's 'store'.")] = None,
+    out: Annotated[str | None, typer.Option(help=f"Store to create or extend ({STORE_HELP}); default: the manifest's 'store'.")] = None,
     only: Annotated[str | None, typer.Option(help="Comma-separated corpora to build (default: all in the manifest).")] = None,
     workers: Annotated[int, typer.Option(help="LocalCluster worker processes; 0 = run in this process.")] = 2,
     scheduler: Annotated[str | None, typer.Option(help="Address of a running dask scheduler.")] = None,
@@ -155,6 +174,7 @@ def build(
     max_seconds: Annotated[float, typer.Option(help=MAX_SECONDS_HELP)] = MAX_SEQUENCE_SECONDS,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
+    storage_option: StorageOption = None,
 ) -> None:
     """Build every corpus of a manifest found under --data-root into one store (resumable).
 
@@ -167,11 +187,15 @@ def build(
     from pipeline.build import format_build_table
     from pipeline.options import BuildOptions
 
+    storage_options = None
+    if out is not None:
+        out, storage_options = _location(out, storage_option)
     try:
         options = BuildOptions(
             body_model=body_model.value if body_model else None, model_dir=str(model_dir) if model_dir else None,
             shard_size=shard_size, max_seconds=max_seconds if max_seconds > 0 else None, retry_failed=retry_failed,
-            lock_timeout=lock_timeout, workers=workers, scheduler=scheduler, progress=progress)
+            lock_timeout=lock_timeout, workers=workers, scheduler=scheduler, progress=progress,
+            storage_options=storage_options)
         summary = run_build(manifest, data_root, out, options, only=only.split(",") if only else None)
     except (StoreBusyError, StoreWriteError) as exc:
         raise _fail(exc, RUN_FAILED) from None
@@ -211,13 +235,14 @@ def corpora() -> None:
 
 @app.command()
 def windows(
-    store: Annotated[Path, typer.Argument(help="Store whose shards get training windows.")],
+    store: Annotated[str, typer.Argument(help=f"Store whose shards get training windows: {STORE_HELP}.")],
     workers: Annotated[int, typer.Option(help="LocalCluster worker processes; 0 = run in this process.")] = 2,
     scheduler: Annotated[str | None, typer.Option(help="Address of a running dask scheduler.")] = None,
     soft_contacts: Annotated[bool, typer.Option(help="Foot contacts 1 below 5 cm, 0.5 below 10 cm (authors' code) instead of 0/1.")] = False,
     force: Annotated[bool, typer.Option(help="Rebuild windows that already exist.")] = False,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
     lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
+    storage_option: StorageOption = None,
 ) -> None:
     """Add controller training windows (features at 10 FPS, all three phases, and ground-truth
     canonical occupancy) to every shard, then the store's normalisation statistics. Resumable.
@@ -226,10 +251,12 @@ def windows(
     written; 2 for a usage error (a STORE that is not a readable MOB store)."""
     from pipeline.windows import build_windows
 
-    _open_store(store)
+    store, storage_options = _location(store, storage_option)
+    _open_store(store, storage_options)
     try:
-        summary = build_windows(str(store), workers=workers, scheduler=scheduler, soft_contacts=soft_contacts,
-                                force=force, progress=progress, lock_timeout=lock_timeout)
+        summary = build_windows(store, workers=workers, scheduler=scheduler, soft_contacts=soft_contacts,
+                                force=force, progress=progress, lock_timeout=lock_timeout,
+                                storage_options=storage_options)
     except MobError as exc:
         raise _fail(exc, RUN_FAILED) from None
     removed = f", removed {len(summary.removed)} leftover groups of an interrupted run" if summary.removed else ""
@@ -239,16 +266,19 @@ def windows(
 
 @app.command()
 def validate(
-    store: Annotated[Path, typer.Argument(help="Store to check.")],
+    store: Annotated[str, typer.Argument(help=f"Store to check: {STORE_HELP}.")],
     quick: Annotated[bool, typer.Option(help="Skip unpacking volumes (structure checks only).")] = False,
+    storage_option: StorageOption = None,
 ) -> None:
-    """Check every schema invariant of a store; exit 1 with the problems listed if any fails
-    (a folder that is not a MOB store included), 2 when STORE does not exist."""
+    """Check every schema invariant of a store (schema v1 or v2); exit 1 with the problems listed if
+    any fails (a folder that is not a MOB store included), 2 when STORE does not exist."""
+    from mob_builder.store.location import is_url
     from mob_builder.store.validate import validate_store
 
-    if "://" not in str(store) and not store.exists():
+    location, storage_options = _location(store, storage_option)
+    if not is_url(location) and not Path(location).exists():
         raise _fail(MobError(f"{store}: no such store"))
-    problems = validate_store(str(store), deep=not quick)
+    problems = validate_store(location, deep=not quick, storage_options=storage_options)
     errors = [p for p in problems if p.level == "error"]
     for problem in problems:
         typer.secho(str(problem), fg=typer.colors.RED if problem.level == "error" else typer.colors.YELLOW, err=True)
@@ -260,9 +290,10 @@ def validate(
 
 @app.command()
 def repair(
-    store: Annotated[Path, typer.Argument(help="Store to repair.")],
+    store: Annotated[str, typer.Argument(help=f"Store to repair: {STORE_HELP}.")],
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Only list what would be dropped.")] = False,
     lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
+    storage_option: StorageOption = None,
 ) -> None:
     """Drop committed shards that are missing or cannot be read, listing the sequences lost, so the
     store validates and `ingest` can extend it again (a rerun re-ingests the lost sources).
@@ -273,8 +304,9 @@ def repair(
     """
     from mob_builder.store.repair import format_repair, repair_store
 
+    store, storage_options = _location(store, storage_option)
     try:
-        result = repair_store(str(store), dry_run=dry_run, lock_timeout=lock_timeout)
+        result = repair_store(store, dry_run=dry_run, lock_timeout=lock_timeout, storage_options=storage_options)
     except (StoreBusyError, StoreWriteError) as exc:
         raise _fail(exc, RUN_FAILED) from None
     except MobError as exc:
@@ -284,15 +316,17 @@ def repair(
 
 @app.command()
 def info(
-    store: Annotated[Path, typer.Argument(help="Store to summarise.")],
+    store: Annotated[str, typer.Argument(help=f"Store to summarise: {STORE_HELP}.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     failures: Annotated[bool, typer.Option(help="List every failed source with its reason.")] = False,
+    storage_option: StorageOption = None,
 ) -> None:
     """Summarise a store: sequences, frames, hours, volumes, splits and the build report."""
     from mob_builder.store.summary import format_summary, summarize
 
+    store, storage_options = _location(store, storage_option)
     try:
-        summary = summarize(str(store))
+        summary = summarize(store, storage_options)
     except MobError as exc:
         raise _fail(exc) from None
     if as_json:
@@ -320,6 +354,30 @@ def render(
     except MobError as exc:
         raise _fail(exc) from None
     typer.echo(f"wrote {path}")
+
+
+@app.command()
+def upgrade(
+    store: Annotated[str, typer.Argument(help=f"Store to upgrade in place: {STORE_HELP}.")],
+    lock_timeout: LockTimeout = DEFAULT_LOCK_TIMEOUT,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    storage_option: StorageOption = None,
+) -> None:
+    """Rewrite a schema v1 store as schema v2 (text columns in core Zarr v3 types, readable by every
+    Zarr v3 implementation), shard by shard; resumable, under the writer lock. Readers take both
+    versions at every point of the run.
+
+    Exit status: 0 when the store is v2; 1 when another writer holds the store or writing fails;
+    2 for a usage error (not a MOB store)."""
+    from mob_builder.store.upgrade import format_upgrade, upgrade_store
+
+    store, storage_options = _location(store, storage_option)
+    _open_store(store, storage_options)
+    try:
+        result = upgrade_store(store, lock_timeout=lock_timeout, storage_options=storage_options, progress=progress)
+    except MobError as exc:
+        raise _fail(exc, RUN_FAILED) from None
+    typer.echo(format_upgrade(result))
 
 
 @app.command()

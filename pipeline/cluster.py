@@ -7,8 +7,19 @@ import logging
 from collections.abc import Callable, Iterable, Iterator
 from typing import TypeVar
 
+from mob_builder.errors import MobError
+from mob_builder.store.location import url_protocol
+
 T = TypeVar("T")
 R = TypeVar("R")
+
+
+def check_workers_reach(location: str, workers: int, scheduler: str | None) -> None:
+    """Refuse a ``memory://`` store with worker processes: each process has its own memory file
+    system, so the workers' shards would never reach the driver's store."""
+    if url_protocol(location) == "memory" and (workers or scheduler):
+        raise MobError(f"{location}: a memory:// store lives in this process only; run with --workers 0 "
+                       "(and no --scheduler)")
 
 
 @contextlib.contextmanager

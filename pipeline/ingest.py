@@ -15,6 +15,7 @@ from pathlib import Path
 
 from mob_builder.corpora import SourceRef, get_corpus, list_corpora
 from mob_builder.errors import MobError, StoreWriteError
+from mob_builder.store.location import store_location
 from mob_builder.store.lock import StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.store.writer import (
@@ -25,7 +26,7 @@ from mob_builder.store.writer import (
     record_run,
     remove_orphans,
 )
-from pipeline.cluster import executor
+from pipeline.cluster import check_workers_reach, executor
 from pipeline.options import BuildOptions, resolve
 from pipeline.tasks import ShardResult, ShardTask, build_shard
 
@@ -167,13 +168,15 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
         paths = paths[:limit]
     if not paths:
         raise MobError(f"{source_dir}: no {corpus} source files (looked for {', '.join(adapter.patterns)})")
-    out = str(Path(out).expanduser().resolve()) if "://" not in str(out) else str(out)
-    with StoreLock(out, f"mob-builder ingest {source_dir}", options.lock_timeout) as lock:
-        root = create_or_open_store(out, options.spec)
+    out = store_location(out)
+    check_workers_reach(out, workers, scheduler)
+    so = options.storage_options
+    with StoreLock(out, f"mob-builder ingest {source_dir}", options.lock_timeout, storage_options=so) as lock:
+        root = create_or_open_store(out, options.spec, so)
         summary = IngestSummary(store=out, corpus=corpus, files=len(paths))
         summary.orphans_removed = len(remove_orphans(root, lock))
 
-        store = MobStore(out)
+        store = MobStore(out, so)
         done = committed_sources(store)
         failed_before = {(f["corpus"], f["sha256"]) for f in store.report.get("failed", [])}
         skipped_before = {(s["corpus"], s["sha256"]) for s in store.report.get("skipped", [])}
@@ -194,7 +197,7 @@ def ingest(source_dir: str | Path, out: str | Path = "mob.zarr", corpus: str | N
                            sources=tuple(b), corpus_options=tuple(sorted(adapter.options().items())),
                            spec=options.spec, body=options.body(), test_fraction=options.test_fraction,
                            mirror=mirror, torch_threads=1 if (workers or scheduler) else None,
-                           max_seconds=options.max_seconds)
+                           max_seconds=options.max_seconds, storage_options=so)
                  for b in batches]
         bar = _progress(len(refs), f"ingest {corpus}", progress and bool(tasks))
         frames = _FrameBar() if progress and tasks and not workers and scheduler is None else None

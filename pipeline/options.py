@@ -9,7 +9,7 @@ Every default is the project's constant (``mob_builder.conventions``, ``mob_buil
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from mob_builder.conventions import DEFAULT_SHARD_SIZE, MAX_SEQUENCE_SECONDS
 from mob_builder.errors import MobError
@@ -37,6 +37,8 @@ class BuildOptions:
     workers: LocalCluster worker processes; 0: run in this process.
     scheduler: address of a running dask scheduler (``tcp://host:8786``) used instead.
     progress: show progress bars.
+    storage_options: fsspec options of a store given as a URL (``--storage-option key=value``:
+        endpoint, credentials...); sent to the workers, never logged or recorded in the store.
     """
 
     spec: VoxelSpec = VoxelSpec()
@@ -51,6 +53,7 @@ class BuildOptions:
     workers: int = 2
     scheduler: str | None = None
     progress: bool = True
+    storage_options: dict | None = field(default=None, repr=False, hash=False)
 
     def __post_init__(self) -> None:
         # Checked here so that a bad value is one usage error, not a failure of every source.

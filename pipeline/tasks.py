@@ -45,6 +45,7 @@ class ShardTask:
     mirror: bool = False
     torch_threads: int | None = 1
     max_seconds: float | None = MAX_SEQUENCE_SECONDS  # longer sequences fail before posing (None: no limit)
+    storage_options: dict | None = field(default=None, repr=False, hash=False)  # of a URL store; never shown
 
 
 @dataclass
@@ -125,5 +126,5 @@ def build_shard(task: ShardTask, progress: Progress | None = None) -> ShardResul
                             "sequences": len(produced)})
         result.frames += sum(r.motion.num_frames for r in produced)
     if records:
-        result.entry = write_shard(task.store, task.shard, records)
+        result.entry = write_shard(task.store, task.shard, records, task.storage_options)
     return result

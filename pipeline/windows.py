@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 from mob_builder.canonical.features import layout_version_problem
 from mob_builder.errors import StoreError
+from mob_builder.store.location import store_location
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
 from mob_builder.store.reader import MobStore
 from mob_builder.store.windows import (
@@ -19,7 +20,7 @@ from mob_builder.store.windows import (
     stats_group,
     windows_group,
 )
-from pipeline.cluster import executor
+from pipeline.cluster import check_workers_reach, executor
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,7 @@ class WindowTask:
     shard: str
     soft_contacts: bool = False
     torch_threads: int | None = 1
+    storage_options: dict | None = field(default=None, repr=False, hash=False)  # of a URL store; never shown
 
 
 def run_window_task(task: WindowTask) -> dict:
@@ -35,7 +37,7 @@ def run_window_task(task: WindowTask) -> dict:
 
     if task.torch_threads:
         torch.set_num_threads(task.torch_threads)
-    return build_shard_windows(task.store, task.shard, task.soft_contacts)
+    return build_shard_windows(task.store, task.shard, task.soft_contacts, task.storage_options)
 
 
 @dataclass
@@ -51,8 +53,8 @@ class WindowsSummary:
 
 
 def build_windows(store: str, *, workers: int = 2, scheduler: str | None = None, soft_contacts: bool = False,
-                  force: bool = False, progress: bool = True,
-                  lock_timeout: float = DEFAULT_LOCK_TIMEOUT) -> WindowsSummary:
+                  force: bool = False, progress: bool = True, lock_timeout: float = DEFAULT_LOCK_TIMEOUT,
+                  storage_options: dict | None = None) -> WindowsSummary:
     """Windows for every committed shard that lacks them (or has another layout version); with
     ``force`` for every shard.
 
@@ -63,18 +65,22 @@ def build_windows(store: str, *, workers: int = 2, scheduler: str | None = None,
     if any shard fails none is switched. Each run first deletes the leftovers of interrupted ones,
     and rewrites the statistics whenever they were not computed from the windows now listed.
     Holds the store's writer lock for the whole run (``lock_timeout``: see ``ingest``).
+    ``store``: a local path or fsspec URL (``storage_options`` for the latter).
     """
     started = time.time()
-    with StoreLock(store, f"mob-builder windows {store}", lock_timeout) as lock:
+    store = store_location(store)
+    check_workers_reach(store, workers, scheduler)
+    with StoreLock(store, f"mob-builder windows {store}", lock_timeout, storage_options=storage_options) as lock:
         # without an exclusive lock another writer may own an uncommitted group: leave leftovers alone
-        return _build_windows(store, workers, scheduler, soft_contacts, force, progress, started, lock.exclusive)
+        return _build_windows(store, workers, scheduler, soft_contacts, force, progress, started, lock.exclusive,
+                              storage_options)
 
 
 def _build_windows(store: str, workers: int, scheduler: str | None, soft_contacts: bool, force: bool,
-                   progress: bool, started: float, exclusive: bool) -> WindowsSummary:
+                   progress: bool, started: float, exclusive: bool, storage_options: dict | None) -> WindowsSummary:
     from tqdm import tqdm
 
-    reader = MobStore(store)
+    reader = MobStore(store, storage_options)
     summary = WindowsSummary(store=store, shards=len(reader.index))
     try:  # a crafted or corrupt group name in the index: refuse before touching anything
         stats_group(reader.attrs)
@@ -82,7 +88,7 @@ def _build_windows(store: str, workers: int, scheduler: str | None, soft_contact
             windows_group(entry)
     except StoreError as exc:
         raise StoreError(f"{store}: {exc}") from None
-    root = open_for_windows(store)
+    root = open_for_windows(store, storage_options)
     summary.removed = remove_leftover_groups(root) if exclusive else []
     todo, replacing = [], set()
     for entry in reader.index:
@@ -90,7 +96,8 @@ def _build_windows(store: str, workers: int, scheduler: str | None, soft_contact
         if done and not force:
             summary.already += 1
         else:
-            todo.append(WindowTask(store, entry["name"], soft_contacts, 1 if (workers or scheduler) else None))
+            todo.append(WindowTask(store, entry["name"], soft_contacts, 1 if (workers or scheduler) else None,
+                                   storage_options))
             if done:
                 replacing.add(entry["name"])
     pending = []  # rebuilt windows of shards whose current ones stay in use until the final switch

@@ -17,7 +17,7 @@ PLAIN_READER = textwrap.dedent('''
     import json, sys
     import numpy as np, zarr, dask.array as da
     root = zarr.open_group(sys.argv[1], mode="r")
-    assert root.attrs["mob_schema_version"] == 1
+    assert root.attrs["mob_schema_version"] == 2
     shard = root.attrs["mob_index"]["shards"][0]["name"]
     g = root["shards"][shard]
     seq = g["sequence"]
@@ -33,7 +33,7 @@ PLAIN_READER = textwrap.dedent('''
     # the pelvis of every frame lies in free space (False) of its volume
     idx = np.floor((joints[:, 0] - origin) / unit).astype(int)
     print(json.dumps({
-        "sequence_id": str(seq["sequence_id"][s]), "frames": n, "shape": shape, "unit": unit,
+        "sequence_id": bytes(seq["sequence_id.utf8"][s]).rstrip(b"\\0").decode(), "frames": n, "shape": shape, "unit": unit,
         "solid": int(volume.sum()), "poses_sum": float(poses.astype(np.float64).sum()),
         "pelvis_free": bool((~volume[tuple(idx.T)]).all()),
         "imported_mob": any(m.split(".")[0] in ("mob_builder", "pipeline", "hoi_controller") for m in sys.modules),

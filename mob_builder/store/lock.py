@@ -16,7 +16,17 @@ started, command}`` for the messages only; it is removed when the holder release
 (left behind by a killed holder, it is simply reused). The lock's descriptor is not
 inheritable: processes started with exec (Dask workers, subprocesses) never hold it.
 
-Where it cannot work: fsspec URLs other than ``file://`` have no lock, and file systems whose
+Object storage (``s3://``): there is no ``flock``, so the lock is an object beside the store
+(``s3://bucket/mob.zarr.lock``) created with a conditional write (``If-None-Match: *``: exactly one
+of two writers creating it at once succeeds) and held as a *lease*: its holder rewrites it every
+third of :data:`LEASE_SECONDS` (``MOB_LOCK_LEASE_SECONDS`` in the environment), and a lock not
+rewritten for a whole lease is stale (its holder died) and is taken over. ``memory://`` stores
+live in one process and are locked like this too. Taking over a stale lease is not atomic
+(two writers taking over the same stale lease at once can both succeed), and the writers'
+clocks must agree to well within a lease.
+
+Where it cannot work: fsspec URLs of protocols without conditional writes (anything but
+``s3``, ``memory`` and local paths) have no lock, and file systems whose
 ``flock`` fails (ENOSYS, ENOLCK, EOPNOTSUPP, EINVAL: some network or FUSE file systems) are
 written without one. Then :attr:`StoreLock.exclusive` is False, a warning says that
 concurrent writers are not detected, and callers must not remove leftover shards (they could
@@ -39,9 +49,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mob_builder.errors import StoreBusyError, StoreWriteError
+from mob_builder.store.location import is_url, store_location, url_protocol
 
 #: Seconds a second writer waits for the lock by default (``--lock-timeout``).
 DEFAULT_LOCK_TIMEOUT = 600.0
+#: Seconds an object-storage lock stays valid without being rewritten by its holder (a killed
+#: holder blocks the next writer this long). ``MOB_LOCK_LEASE_SECONDS`` overrides it.
+LEASE_SECONDS = 60.0
+#: URL protocols whose file systems create an object only if it does not exist, atomically.
+CONDITIONAL_CREATE = ("s3", "s3a", "memory")
 LOCK_SUFFIX = ".lock"
 #: ``flock`` errors that mean "this file system cannot lock", not "someone holds the lock".
 _NO_FLOCK = {errno.ENOSYS, errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP, errno.EINVAL}
@@ -55,12 +71,16 @@ _HELD_GUARD = threading.Lock()
 
 def local_store_path(store: str | Path) -> Path | None:
     """The absolute local path of a store (plain path or ``file://`` URL), None for other URLs."""
-    text = str(store)
-    if text.startswith("file://"):
-        text = text[len("file://"):]
-    elif "://" in text:
-        return None
-    return Path(text).expanduser().resolve()
+    location = store_location(store)
+    return None if is_url(location) else Path(location)
+
+
+def lease_seconds() -> float:
+    """:data:`LEASE_SECONDS`, or ``MOB_LOCK_LEASE_SECONDS`` from the environment."""
+    try:
+        return max(0.5, float(os.environ.get("MOB_LOCK_LEASE_SECONDS", LEASE_SECONDS)))
+    except ValueError:
+        return LEASE_SECONDS
 
 
 def lock_file(store: str | Path) -> Path | None:
@@ -83,16 +103,19 @@ class StoreLock:
     """
 
     def __init__(self, store: str | Path, command: str, timeout: float = DEFAULT_LOCK_TIMEOUT,
-                 notify: Callable[[str], None] = _warn) -> None:
+                 notify: Callable[[str], None] = _warn, storage_options: dict | None = None) -> None:
         self.store = str(store)
+        self.location = store_location(store)
         self.command = command
         self.timeout = max(0.0, float(timeout))
         self.notify = notify
-        self.path = lock_file(store)
+        self.path = lock_file(self.location)
         self.exclusive = False
         self._fd: int | None = None
         self._key: tuple[str, int] | None = None
         self._nested = False
+        self._lease: _Lease | None = None
+        self._storage_options = storage_options
 
     @property
     def held(self) -> bool:
@@ -102,7 +125,7 @@ class StoreLock:
         return holder is not None and (holder is self or self._nested)
 
     def _thread_key(self) -> tuple[str, int]:
-        return (str(self.path) if self.path is not None else self.store, threading.get_ident())
+        return (str(self.path) if self.path is not None else self.location, threading.get_ident())
 
     # -- holder record ---------------------------------------------------------------------
     def holder(self) -> str:
@@ -181,8 +204,13 @@ class StoreLock:
         if outer is not None:  # this thread already writes this store (build -> ingest)
             self._nested, self.exclusive = True, outer.exclusive
             return self
-        if self.path is None:
-            self._unlocked("not a local path, so it cannot be locked")
+        if self.path is None and url_protocol(self.location) in CONDITIONAL_CREATE:
+            self._lease = _Lease(self)
+            self._lease.acquire()
+            self.exclusive = True
+        elif self.path is None:
+            self._unlocked(f"{url_protocol(self.location)}:// has no conditional writes here, so the store cannot "
+                           "be locked")
         else:
             self._fd = self._flock()
             self.exclusive = self._fd is not None
@@ -202,6 +230,9 @@ class StoreLock:
             with _HELD_GUARD:
                 _HELD.pop(self._key, None)
             self._key = None
+        if self._lease is not None:
+            self._lease.release()
+            self._lease = None
         if self._fd is None:
             return
         try:  # remove the file while still holding the lock (waiters then re-open the path)
@@ -218,3 +249,95 @@ class StoreLock:
     def __exit__(self, *exc_info) -> None:
         if not self._nested:
             self.release()
+
+
+class _Lease:
+    """The object-storage lock of a :class:`StoreLock` (see the module): an object created only if
+    absent, rewritten by a daemon thread while held, deleted on release if it is still ours."""
+
+    def __init__(self, lock: StoreLock) -> None:
+        import fsspec
+
+        self.lock = lock
+        self.url = lock.location + LOCK_SUFFIX
+        self.fs, self.key = fsspec.core.url_to_fs(self.url, **(lock._storage_options or {}))
+        self.token = f"{socket.gethostname()}:{os.getpid()}:{threading.get_ident()}:{time.time_ns()}"
+        self.lease = lease_seconds()
+        from mob_builder.store.writer import now
+
+        self.started = now()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _record(self) -> bytes:
+        return json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "started": self.started,
+                           "command": self.lock.command, "token": self.token, "lease_s": self.lease,
+                           "renewed": time.time()}).encode()
+
+    def read(self) -> dict | None:
+        """The lock object's record; None when there is none; {} when it does not parse."""
+        try:
+            data = self.fs.cat_file(self.key)
+        except FileNotFoundError:
+            return None
+        try:
+            info = json.loads(data)
+            return info if isinstance(info, dict) else {}
+        except ValueError:
+            return {}
+
+    def holder(self, info: dict | None) -> str:
+        try:
+            who = f"{info['host']} pid {info['pid']} since {info['started']} ({info['command']})"
+        except (KeyError, TypeError):
+            who = "another process (which has not recorded itself yet)"
+        return f"store {self.lock.store} is being written by {who}"
+
+    def _create(self) -> bool:
+        try:
+            self.fs.pipe_file(self.key, self._record(), mode="create")
+            return True
+        except FileExistsError:
+            return False
+        except OSError as exc:
+            if "precondition" in str(exc).lower() or "412" in str(exc):
+                return False
+            raise StoreWriteError.from_os_error(self.lock.store, "its writer lock", exc) from exc
+
+    def acquire(self) -> None:
+        deadline = time.monotonic() + self.lock.timeout
+        shown = None
+        while not self._create():
+            info = self.read()
+            if info is not None:
+                age = time.time() - float(info.get("renewed", 0) or 0)
+                if age > float(info.get("lease_s", LEASE_SECONDS) or LEASE_SECONDS):
+                    self.lock.notify(f"{self.holder(info)}, but that lock was last renewed {age:.0f} s ago "
+                                     "(its writer died): taking it over")
+                    with contextlib.suppress(FileNotFoundError):
+                        self.fs.rm_file(self.key)
+                    continue
+            holder = self.holder(info)
+            if time.monotonic() >= deadline:
+                tail = ("not waiting (--lock-timeout 0)" if self.lock.timeout == 0
+                        else f"gave up after waiting {self.lock.timeout:g} s (--lock-timeout)")
+                raise StoreBusyError(f"{holder}; {tail}")
+            if holder != shown:
+                self.lock.notify(f"{holder}; waiting up to {self.lock.timeout:g} s (--lock-timeout)")
+                shown = holder
+            time.sleep(min(_POLL_SECONDS * 5, max(0.0, deadline - time.monotonic())))
+        self._thread = threading.Thread(target=self._renew, name="mob-lock-lease", daemon=True)
+        self._thread.start()
+
+    def _renew(self) -> None:
+        while not self._stop.wait(self.lease / 3):
+            with contextlib.suppress(Exception):  # a missed renewal is retried; the lease has margin
+                self.fs.pipe_file(self.key, self._record())
+
+    def release(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        with contextlib.suppress(Exception):  # never hide the run's own outcome
+            if (self.read() or {}).get("token") == self.token:
+                self.fs.rm_file(self.key)

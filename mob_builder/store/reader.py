@@ -1,4 +1,5 @@
-"""Reading MOB stores (ours; other projects can use plain zarr, see the README recipe)."""
+"""Reading MOB stores of schema v1 and v2 (ours; other projects can use any Zarr v3 reader, see the
+README section "Reading a store without this package")."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import zarr
 
 from mob_builder.errors import StoreError
 from mob_builder.grid import VoxelGrid
+from mob_builder.store.location import store_location
 from mob_builder.store.schema import (
     ATTR_INDEX,
     ATTR_META,
@@ -19,11 +21,46 @@ from mob_builder.store.schema import (
     FRAME_GROUP,
     OCCUPANCY_BITS,
     OCCUPANCY_GROUP,
-    SCHEMA_VERSION,
+    READABLE_VERSIONS,
     SEQUENCE_GROUP,
     SEQUENCE_NAMES,
     SHARDS_GROUP,
+    TEXT_NAMES,
+    shard_version,
+    stored_name,
 )
+from mob_builder.store.text import as_text, decode_text
+
+
+def open_root(location: str, mode: str = "r", storage_options: dict | None = None) -> zarr.Group:
+    """The root group of the store at ``location`` (a :func:`store_location` result): every open of
+    a store's root goes through here, so local paths and fsspec URLs (with their storage options)
+    are opened alike."""
+    kwargs = {"storage_options": storage_options} if storage_options and "://" in location else {}
+    return zarr.open_group(location, mode=mode, zarr_format=3, **kwargs)
+
+
+def location_of(root: zarr.Group) -> str:
+    """Where an opened store lives: its local path, or ``<protocol>://<path>`` of an fsspec store."""
+    store = root.store
+    local = getattr(store, "root", None)
+    if local is not None:
+        return str(local)
+    fs, path = getattr(store, "fs", None), getattr(store, "path", "")
+    if fs is not None:
+        protocol = fs.protocol[0] if isinstance(fs.protocol, (tuple, list)) else fs.protocol
+        return store_location(f"{protocol}://{path.lstrip('/')}") if protocol not in ("file", "local") else str(path)
+    return str(store)
+
+
+def read_sequence_column(group: zarr.Group, column: str, version: int, what: str = "") -> np.ndarray:
+    """Sequence column ``column`` of a shard's ``sequence`` group, stored by schema ``version``, with
+    the same values for both: text columns as :data:`~mob_builder.store.text.TEXT_DTYPE` strings.
+    ``KeyError`` when the array is missing; ``what`` names it in decoding errors."""
+    values = np.asarray(group[stored_name(column, version)][...])
+    if column not in TEXT_NAMES:
+        return values
+    return decode_text(values, what or column) if version >= 2 else as_text(values)
 
 
 def unpack_volume(bits: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
@@ -64,17 +101,32 @@ class MobStore:
 
     def __init__(self, path: str, storage_options: dict | None = None) -> None:
         self.path = str(path)
+        self.location = store_location(self.path)
+        self.storage_options = storage_options
         try:
-            self.root = zarr.open_group(self.path, mode="r", zarr_format=3, storage_options=storage_options)
+            self.root = open_root(self.location, "r", storage_options)
         except Exception as exc:
             raise StoreError(f"{self.path}: not a readable Zarr v3 group ({type(exc).__name__}: {exc})") from exc
         attrs = self.root.attrs.asdict()
         version = attrs.get(ATTR_VERSION)
         if version is None:
             raise StoreError(f"{self.path}: not a MOB store (no {ATTR_VERSION} attribute)")
-        if version != SCHEMA_VERSION:
-            raise StoreError(f"{self.path}: schema version {version}; this reader knows {SCHEMA_VERSION}")
+        if version not in READABLE_VERSIONS:
+            raise StoreError(f"{self.path}: schema version {version}; this reader knows "
+                             f"{', '.join(map(str, READABLE_VERSIONS))}")
         self.attrs = attrs
+        self._versions: dict[str, int] = {}
+
+    @property
+    def version(self) -> int:
+        """The store's schema version (its root attribute)."""
+        return int(self.attrs[ATTR_VERSION])
+
+    def shard_version(self, name: str) -> int:
+        """Schema version of shard ``name`` (v1 and v2 shards mix while an upgrade runs)."""
+        if name not in self._versions:
+            self._versions[name] = shard_version(self.shard(name).attrs.asdict())
+        return self._versions[name]
 
     @property
     def meta(self) -> dict:
@@ -102,10 +154,15 @@ class MobStore:
     def sequence_table(self, name: str, columns: tuple[str, ...] = SEQUENCE_NAMES) -> dict[str, np.ndarray]:
         """The per-sequence columns of one shard (all rows)."""
         group = self.shard(name)[SEQUENCE_GROUP]
-        try:
-            return {c: np.asarray(group[c][...]) for c in columns}
-        except KeyError as exc:
-            raise StoreError(f"{self.path}: shard {name!r} lacks sequence column {exc}") from None
+        version = self.shard_version(name)
+        out = {}
+        for c in columns:
+            try:
+                out[c] = read_sequence_column(group, c, version, f"{self.path}: shard {name!r} sequence/{c}")
+            except KeyError:
+                raise StoreError(f"{self.path}: shard {name!r} lacks sequence column "
+                                 f"{stored_name(c, version)!r}") from None
+        return out
 
     @cached_property
     def table(self) -> dict[str, np.ndarray]:

@@ -19,12 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import zarr
-
 from mob_builder.store.lock import DEFAULT_LOCK_TIMEOUT, StoreLock
-from mob_builder.store.reader import MobStore
-from mob_builder.store.schema import ATTR_INDEX, ATTR_REPORT, SEQUENCE_GROUP, SHARDS_GROUP
-from mob_builder.store.validate import describe_error, read_arrays, read_shard, read_windows
+from mob_builder.store.reader import MobStore, open_root
+from mob_builder.store.schema import ATTR_INDEX, ATTR_REPORT, SEQUENCE_GROUP, SHARDS_GROUP, shard_version, stored_name
+from mob_builder.store.validate import decode_text_columns, describe_error, read_arrays, read_shard, read_windows
 
 
 @dataclass
@@ -69,7 +67,16 @@ def _lost_shard(root, entry: dict, problems) -> LostShard:
     except Exception:
         group = None
     if group is not None:
-        read = read_arrays(group, ("sequence_id", "corpus", "source_sha256"), f"{SHARDS_GROUP}/{name}")
+        try:
+            version = shard_version(root[f"{SHARDS_GROUP}/{name}"].attrs.asdict())
+        except Exception:
+            version = 1
+        read = read_arrays(group, [stored_name(c, version) for c in ("sequence_id", "corpus", "source_sha256")],
+                           f"{SHARDS_GROUP}/{name}")
+        read.values = {f"{SEQUENCE_GROUP}/{k}": v for k, v in read.values.items()}
+        read.arrays = {f"{SEQUENCE_GROUP}/{k}": v for k, v in read.arrays.items()}
+        decode_text_columns(read, version, f"{SHARDS_GROUP}/{name}")
+        read.values = {k.split("/", 1)[1]: v for k, v in read.values.items()}
         if "sequence_id" in read.values:
             ids = [str(v) for v in read.values["sequence_id"]]
         if "corpus" in read.values and "source_sha256" in read.values:
@@ -91,7 +98,8 @@ def scan_store(store: MobStore) -> RepairResult:
     return result
 
 
-def repair_store(path: str, dry_run: bool = False, lock_timeout: float = DEFAULT_LOCK_TIMEOUT) -> RepairResult:
+def repair_store(path: str, dry_run: bool = False, lock_timeout: float = DEFAULT_LOCK_TIMEOUT,
+                 storage_options: dict | None = None) -> RepairResult:
     """Drop the lost shards and unreadable windows of the store at ``path`` (see the module).
 
     ``dry_run`` only reports. Raises :class:`~mob_builder.errors.StoreError` when ``path`` is
@@ -100,21 +108,22 @@ def repair_store(path: str, dry_run: bool = False, lock_timeout: float = DEFAULT
     next ingest removes.
     """
     if dry_run:
-        return scan_store(MobStore(path))
+        return scan_store(MobStore(path, storage_options))
     # scanning, the index rewrite and every delete run under the writer lock: no ingest or
     # windows build commits while repair works
-    with StoreLock(path, f"mob-builder repair {path}", lock_timeout):
-        result = scan_store(MobStore(path))
+    with StoreLock(path, f"mob-builder repair {path}", lock_timeout, storage_options=storage_options):
+        store = MobStore(path, storage_options)
+        result = scan_store(store)
         result.dry_run = False
         if result.changed:
-            _apply(path, result)
+            _apply(store.location, result, storage_options)
     return result
 
 
-def _apply(path: str, result: RepairResult) -> None:
+def _apply(path: str, result: RepairResult, storage_options: dict | None = None) -> None:
     from mob_builder.store.windows import ROOT_STATS_ATTR, stats_group, windows_group, write_store_stats
 
-    root = zarr.open_group(path, mode="r+", zarr_format=3)
+    root = open_root(path, "r+", storage_options)
     attrs = root.attrs.asdict()  # read again: what is committed now is what we rewrite
     lost = {s.name for s in result.lost}
     no_windows = {name for name, _ in result.windows_dropped}

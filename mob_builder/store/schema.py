@@ -1,4 +1,4 @@
-"""MOB store schema, version 1: the public contract of every store we write.
+"""MOB store schema, version 2 (and 1, still read): the public contract of every store we write.
 
 A store is a Zarr v3 group::
 
@@ -25,6 +25,16 @@ Training windows (``mob-builder windows``) add ``shards/<name>/windows/`` (one r
 ``W``, and per run, ``R``: one sequence at one 10 FPS phase offset, its windows contiguous in step
 order) with per-shard sums in ``windows/stats/``, and the root statistics group ``stats/``.
 
+Versions. Schema v2 uses core Zarr v3 data types only, so any Zarr v3 implementation
+(zarr-python, tensorstore, zarrs, zarr.js) reads every array. The one difference from v1 is the
+text columns (dtype ``str`` below): v1 stored ``sequence/<name>`` with zarr-python's ``string``
+data type (``vlen-utf8`` codec, an extension other readers reject); v2 stores
+``sequence/<name>.utf8``, a ``uint8`` array ``[S, L]`` holding each row's UTF-8 bytes padded with
+zero bytes to the longest row (``L >= 1``; text never holds a NUL character). Each shard records
+its own version in its ``mob_shard`` attributes (absent: 1), so a store that ``mob-builder
+upgrade`` was interrupted in reads shard by shard; the root's ``mob_schema_version`` is raised
+to 2 once every shard is. Readers take both; writers extend a store in its own version.
+
 This module is the single description of those arrays: the writers, the validator, the loader's
 checks and the README tables are all generated from :data:`SEQUENCE_COLUMNS`,
 :data:`FRAME_COLUMNS`, :func:`window_columns`, :data:`RUN_COLUMNS` and :func:`stats_columns`.
@@ -38,7 +48,11 @@ from dataclasses import dataclass
 
 from mob_builder.conventions import GOAL_JOINTS, TARGET_FPS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Versions this package reads (and extends, in their own encoding).
+READABLE_VERSIONS = (1, 2)
+#: Name suffix of a text column's array in schema v2 (``sequence/sequence_id.utf8``).
+TEXT_SUFFIX = ".utf8"
 SHARDS_GROUP = "shards"
 SEQUENCE_GROUP = "sequence"
 FRAME_GROUP = "frame"
@@ -136,6 +150,26 @@ FRAME_COLUMNS: tuple[Column, ...] = (
 )
 
 SEQUENCE_NAMES = tuple(c.name for c in SEQUENCE_COLUMNS)
+#: The text columns (dtype ``str``): how they are stored depends on the shard's schema version.
+TEXT_NAMES = tuple(c.name for c in SEQUENCE_COLUMNS if c.dtype == "str")
+
+
+def stored_name(column: str, version: int) -> str:
+    """Array name of sequence column ``column`` in a shard of schema ``version``: text columns of
+    v2 carry :data:`TEXT_SUFFIX`, everything else is stored under its own name."""
+    return column + TEXT_SUFFIX if version >= 2 and column in TEXT_NAMES else column
+
+
+def shard_arrays(version: int) -> tuple[str, ...]:
+    """Paths (relative to the shard group) of every array of a shard's motion part."""
+    return (tuple(f"{SEQUENCE_GROUP}/{stored_name(c.name, version)}" for c in SEQUENCE_COLUMNS)
+            + tuple(f"{FRAME_GROUP}/{c.name}" for c in FRAME_COLUMNS) + (f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}",))
+
+
+def shard_version(shard_attrs: dict) -> int:
+    """Schema version of a shard, from its group attributes (``mob_shard.schema_version``; shards
+    written before v2 record none and are v1)."""
+    return int((shard_attrs.get(ATTR_SHARD) or {}).get("schema_version", 1))
 
 #: The three feature vectors of a window (widths: :mod:`mob_builder.canonical.features`).
 FEATURES = ("x", "h", "y")
@@ -192,17 +226,21 @@ def stats_columns(root: bool = False) -> tuple[Column, ...]:
 
 
 def _rows(group: str, columns: tuple[Column, ...], lead: str | None) -> list[str]:
-    """Table rows of ``columns`` under ``group``; ``lead`` names the leading dimension (None: the
-    shape is the tail alone)."""
+    """Table rows of ``columns`` under ``group`` as schema v2 stores them; ``lead`` names the
+    leading dimension (None: the shape is the tail alone)."""
     rows = []
     for c in columns:
         dims = ([lead] if lead else []) + ["B" if t == -1 else str(t) for t in c.tail]
-        rows.append(f"| `{group}/{c.name}` | {c.dtype} | [{', '.join(dims)}] | {c.units} | {c.doc} |")
+        dtype, doc = c.dtype, c.doc
+        if c.dtype == "str":
+            dims, dtype, doc = dims + ["L"], "uint8", f"{doc} (UTF-8, zero-padded)"
+        name = stored_name(c.name, SCHEMA_VERSION) if group == SEQUENCE_GROUP else c.name
+        rows.append(f"| `{group}/{name}` | {dtype} | [{', '.join(dims)}] | {c.units} | {doc} |")
     return rows
 
 
 def schema_table() -> str:
-    """The arrays of schema v1 as a Markdown table (pasted into the README)."""
+    """The arrays of a shard in schema v2 as a Markdown table (pasted into the README)."""
     rows = ["| array | dtype | shape | units | meaning |", "|---|---|---|---|---|"]
     rows += _rows(SEQUENCE_GROUP, SEQUENCE_COLUMNS, "S") + _rows(FRAME_GROUP, FRAME_COLUMNS, "N")
     rows.append(f"| `{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}` | uint8 | [M] | bits | scene volumes, np.packbits of the C-order bool volume, concatenated |")

@@ -20,16 +20,20 @@ def solid_voxels(bits: np.ndarray) -> int:
 
 
 def disk_bytes(path: str) -> int | None:
+    """Bytes of the files under a local store (None for a URL or a missing folder)."""
+    if "://" in path:
+        return None
     root = Path(path)
     if not root.is_dir():
         return None
     return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
 
 
-def summarize(path: str) -> dict:
-    """Counts of the store at ``path``. Shards whose sequence table or occupancy cannot be read
-    are listed under ``unreadable_shards`` (shard, reason) and left out of every count."""
-    store = MobStore(path)
+def summarize(path: str, storage_options: dict | None = None) -> dict:
+    """Counts of the store at ``path`` (a local path or fsspec URL). Shards whose sequence table or
+    occupancy cannot be read are listed under ``unreadable_shards`` (shard, reason) and left out of
+    every count."""
+    store = MobStore(path, storage_options)
     per_corpus: dict[str, dict] = defaultdict(lambda: defaultdict(float))
     splits: dict[str, int] = defaultdict(int)
     free_m3 = []

@@ -23,6 +23,7 @@ from mob_builder.errors import StoreError
 from mob_builder.store.reader import MobStore, frame_rows, unpack_volume, volume_bytes
 from mob_builder.store.schema import (
     ATTR_SHARD,
+    ATTR_VERSION,
     ATTR_WINDOWS,
     FEATURES,
     FRAME_COLUMNS,
@@ -32,6 +33,7 @@ from mob_builder.store.schema import (
     MAX_TRANS_M,
     OCCUPANCY_BITS,
     OCCUPANCY_GROUP,
+    READABLE_VERSIONS,
     ROOT_STATS_ATTR,
     ROTATION_6D_TOLERANCE,
     RUN_COLUMNS,
@@ -39,9 +41,14 @@ from mob_builder.store.schema import (
     SEQUENCE_GROUP,
     SHARDS_GROUP,
     STATS_GROUP,
+    TEXT_NAMES,
+    shard_arrays,
+    shard_version,
     stats_columns,
+    stored_name,
     window_columns,
 )
+from mob_builder.store.text import as_text, decode_text
 
 _SHA = re.compile(r"^[0-9a-f]{64}$")
 #: Fraction of stored joint positions that must fall in free (human) voxels of their own
@@ -69,7 +76,11 @@ def describe_error(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def _dtype_ok(array, column) -> bool:
+def _dtype_ok(array, column, version: int = 1) -> bool:
+    """Whether stored ``array`` has the data type schema ``version`` gives ``column`` (a v2 text
+    column: 2-D uint8; a v1 one: zarr-python's ``string`` type)."""
+    if column.dtype == "str" and version >= 2:
+        return np.dtype(array.dtype) == np.uint8 and len(array.shape) == 2
     if column.dtype == "str":
         return array.dtype.kind in ("U", "O", "T") or str(array.dtype).startswith("<U") or "str" in str(array.dtype).lower()
     return np.dtype(array.dtype) == np.dtype(column.dtype)
@@ -108,6 +119,7 @@ class GroupRead:
     values: dict[str, np.ndarray] = field(default_factory=dict)
     arrays: dict[str, object] = field(default_factory=dict)
     problems: list[Problem] = field(default_factory=list)
+    version: int = 1  # schema version of the shard read (read_shard)
 
 
 def read_arrays(group, names: Iterable[str], where: str, require_all_chunks: bool = False) -> GroupRead:
@@ -135,15 +147,28 @@ def read_arrays(group, names: Iterable[str], where: str, require_all_chunks: boo
     return out
 
 
-#: Paths of the arrays of a shard's motion part (``sequence/``, ``frame/``, ``occupancy/``).
-SHARD_ARRAYS: tuple[str, ...] = tuple(f"{SEQUENCE_GROUP}/{c.name}" for c in SEQUENCE_COLUMNS) + \
-    tuple(f"{FRAME_GROUP}/{c.name}" for c in FRAME_COLUMNS) + (f"{OCCUPANCY_GROUP}/{OCCUPANCY_BITS}",)
+def decode_text_columns(read: GroupRead, version: int, where: str) -> None:
+    """Replace the text columns in ``read`` (stored by schema ``version``) by their strings, keyed
+    ``sequence/<name>`` as every other column; a v2 column that does not decode becomes a problem."""
+    for name in TEXT_NAMES:
+        stored = f"{SEQUENCE_GROUP}/{stored_name(name, version)}"
+        key = f"{SEQUENCE_GROUP}/{name}"
+        if stored not in read.values:
+            continue
+        raw = read.values.pop(stored)
+        read.arrays[key] = read.arrays.pop(stored)
+        try:
+            read.values[key] = decode_text(raw, f"{where}/{stored}") if version >= 2 else as_text(raw)
+        except StoreError as exc:
+            read.problems.append(Problem("error", f"{where}/{stored}", f"cannot decode: {exc}"))
 
 
 def read_shard(root, name: str) -> tuple[object | None, GroupRead]:
-    """Open committed shard ``name`` and read every array of its motion part; never raises.
+    """Open committed shard ``name`` and read every array of its motion part (as its schema version
+    stores them, :func:`~mob_builder.store.schema.shard_arrays`); never raises.
 
-    Returns the shard group (None when it is missing or cannot be opened) and what was read.
+    Returns the shard group (None when it is missing or cannot be opened) and what was read, text
+    columns decoded and keyed ``sequence/<name>`` in both versions (``read.version``).
     A shard that does not open, or whose read has problems, is unreadable (``repair`` drops it).
     """
     where = f"{SHARDS_GROUP}/{name}"
@@ -151,10 +176,14 @@ def read_shard(root, name: str) -> tuple[object | None, GroupRead]:
         if name not in root[SHARDS_GROUP]:
             return None, GroupRead(problems=[Problem("error", where, "listed in the index but missing")])
         group = root[f"{SHARDS_GROUP}/{name}"]
-        marker = group.attrs.asdict().get(ATTR_SHARD, {})
+        attrs = group.attrs.asdict()
+        marker = attrs.get(ATTR_SHARD, {})
+        version = shard_version(attrs)
     except Exception as exc:
         return None, GroupRead(problems=[Problem("error", where, f"cannot open: {describe_error(exc)}")])
-    read = read_arrays(group, SHARD_ARRAYS, where, require_all_chunks=bool(marker.get("all_chunks_stored")))
+    read = read_arrays(group, shard_arrays(version), where, require_all_chunks=bool(marker.get("all_chunks_stored")))
+    read.version = version
+    decode_text_columns(read, version, where)
     if not marker.get("complete"):
         read.problems.insert(0, Problem("error", where, "shard was never marked complete"))
     return group, read
@@ -302,14 +331,15 @@ class _Seen:
     mirror_links: list[tuple[str, str]] = field(default_factory=list)
 
 
-def validate_store(path: str, deep: bool = True) -> list[Problem]:
-    """All problems found in the store at ``path`` (empty list: valid). Never raises.
+def validate_store(path: str, deep: bool = True, storage_options: dict | None = None) -> list[Problem]:
+    """All problems found in the store at ``path`` (a local path or fsspec URL; schema v1 or v2)
+    (empty list: valid). Never raises.
 
     ``deep`` also unpacks every volume, checks that the stored joints lie in free space and
     recomputes windows of a sequence per shard.
     """
     try:
-        store = MobStore(path)
+        store = MobStore(path, storage_options)
     except StoreError as exc:
         return [Problem("error", path, str(exc))]
     except Exception as exc:
@@ -356,12 +386,24 @@ def _check_shard(root, entry: dict, deep: bool, seen: _Seen) -> list[Problem]:
     def error(at: str, message: str) -> None:
         problems.append(Problem("error", at, message))
 
+    store_version = int(root.attrs.get(ATTR_VERSION, 1))
+    if read.version not in READABLE_VERSIONS:
+        error(where, f"schema version {read.version}; this validator knows {', '.join(map(str, READABLE_VERSIONS))}")
+        return problems
+    if read.version < store_version:
+        error(where, f"a schema v{read.version} shard in a schema v{store_version} store")
+    elif read.version > store_version:
+        problems.append(Problem("warning", where, f"schema v{read.version} shard in a v{store_version} store: an "
+                                "upgrade was interrupted (rerun mob-builder upgrade)"))
+
     table = {k.split("/", 1)[1]: v for k, v in read.values.items() if k.startswith(SEQUENCE_GROUP + "/")}
     frames = {k.split("/", 1)[1]: v for k, v in read.values.items() if k.startswith(FRAME_GROUP + "/")}
     for column in SEQUENCE_COLUMNS:
         array = read.arrays.get(f"{SEQUENCE_GROUP}/{column.name}")
-        if array is not None and not _dtype_ok(array, column):
-            error(f"{where}/{SEQUENCE_GROUP}/{column.name}", f"dtype {array.dtype}, expected {column.dtype}")
+        if array is not None and not _dtype_ok(array, column, read.version):
+            expected = "[S, L] uint8 (UTF-8)" if column.dtype == "str" and read.version >= 2 else column.dtype
+            error(f"{where}/{SEQUENCE_GROUP}/{stored_name(column.name, read.version)}",
+                  f"dtype {array.dtype}, expected {expected}")
     count = entry["sequences"]
     for key, values in table.items():
         if values.shape[0] != count:

@@ -26,7 +26,8 @@ import zarr
 
 from mob_builder.canonical.features import check_layout_version
 from mob_builder.errors import StoreError
-from mob_builder.store.reader import MobStore
+from mob_builder.store.location import store_location
+from mob_builder.store.reader import MobStore, open_root
 from mob_builder.store.schema import OCCUPANCY_BITS, OCCUPANCY_GROUP, SEQUENCE_GROUP, SHARDS_GROUP, window_columns
 from mob_builder.store.windows import ATTR_WINDOWS, FEATURE_WIDTHS, ROOT_STATS_ATTR, WINDOWS_GROUP, stats_group
 
@@ -167,8 +168,7 @@ class ShardReader:
 
     def _root(self, store: int) -> zarr.Group:
         if store not in self._roots:
-            kwargs = {"storage_options": self.storage_options} if self.storage_options else {}
-            self._roots[store] = zarr.open_group(self.stores[store], mode="r", zarr_format=3, **kwargs)
+            self._roots[store] = open_root(store_location(self.stores[store]), "r", self.storage_options)
         return self._roots[store]
 
     def _node(self, ref: ShardRef, container, key: str, shown: str, missing: str | None = None):

@@ -36,7 +36,7 @@ from mob_builder.canonical.occupancy import CELL_SIZE, CELLS, PACKED_BYTES
 from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.canonical.windows import sequence_windows
 from mob_builder.errors import StoreError
-from mob_builder.store.reader import frame_rows, volume_bytes
+from mob_builder.store.reader import frame_rows, open_root, read_sequence_column, volume_bytes
 from mob_builder.store.schema import (
     ATTR_INDEX,
     ATTR_WINDOWS,
@@ -52,6 +52,7 @@ from mob_builder.store.schema import (
     WINDOW_CHUNK,
     WINDOWS_GROUP,
     Column,
+    shard_version,
     stats_columns,
     window_columns,
 )
@@ -96,9 +97,10 @@ def windows_digest(entries: list[Mapping]) -> str:
     return hashlib.sha256(json.dumps(built, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def open_for_windows(store_path: str) -> zarr.Group:
-    """The root group of the store at ``store_path``, opened for a windows run (read-write)."""
-    return zarr.open_group(store_path, mode="r+", zarr_format=3)
+def open_for_windows(store_path: str, storage_options: dict | None = None) -> zarr.Group:
+    """The root group of the store at ``store_path`` (a local path or fsspec URL), opened for a
+    windows run (read-write)."""
+    return open_root(store_path, "r+", storage_options)
 
 
 def _fresh_name(default: str, taken: set[str]) -> str:
@@ -133,7 +135,8 @@ def _array(group: zarr.Group, column: Column, values: np.ndarray) -> None:
     write_column(group, column, np.asarray(values, dtype=column.dtype), WINDOW_CHUNK, attrs=False)
 
 
-def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False) -> dict:
+def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False,
+                        storage_options: dict | None = None) -> dict:
     """Compute and write the windows group of ``shards/<shard>`` from the shard's stored sequences;
     return its summary (the index entry's ``windows``, plus ``shard``).
 
@@ -141,7 +144,7 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
     ``windows.<6 hex>`` beside the committed one, which stays untouched (readers keep using it
     until :func:`commit_windows` switches the index). A leftover of the chosen name is replaced.
     """
-    root = open_for_windows(store_path)
+    root = open_for_windows(store_path, storage_options)
     group = root[f"{SHARDS_GROUP}/{shard}"]
     entry = next((e for e in root.attrs.asdict()[ATTR_INDEX]["shards"] if e["name"] == shard), {"name": shard})
     if entry.get("windows"):
@@ -149,9 +152,10 @@ def build_shard_windows(store_path: str, shard: str, soft_contacts: bool = False
     else:
         target = WINDOWS_GROUP
     seq = group[SEQUENCE_GROUP]
-    table = {k: np.asarray(seq[k][...]) for k in ("frame_offset", "frame_count", "occ_offset", "occ_nbytes",
-                                                   "occ_shape", "occ_origin", "occ_unit", "foot_rest_height",
-                                                   "mirrored", "split")}
+    version = shard_version(group.attrs.asdict())
+    table = {k: read_sequence_column(seq, k, version, f"{store_path}: {SHARDS_GROUP}/{shard}/{SEQUENCE_GROUP}/{k}")
+             for k in ("frame_offset", "frame_count", "occ_offset", "occ_nbytes", "occ_shape", "occ_origin",
+                       "occ_unit", "foot_rest_height", "mirrored", "split")}
     frames = {k: np.asarray(group[FRAME_GROUP][k][...]) for k in ("poses", "trans", "joints")}
     # corrupt or implausible motion must not become windows and statistics that then pass
     check_frames(frames, f"{store_path}: {SHARDS_GROUP}/{shard}", table["frame_offset"])

@@ -15,7 +15,8 @@ from mob_builder import __version__
 from mob_builder.conventions import TARGET_FPS
 from mob_builder.errors import StoreError, StoreWriteError
 from mob_builder.record import SequenceRecord, VoxelSpec
-from mob_builder.store.lock import StoreLock, lock_file
+from mob_builder.store.lock import StoreLock
+from mob_builder.store.reader import open_root
 from mob_builder.store.schema import (
     ATTR_INDEX,
     ATTR_META,
@@ -28,13 +29,16 @@ from mob_builder.store.schema import (
     FRAME_GROUP,
     OCCUPANCY_BITS,
     OCCUPANCY_GROUP,
+    READABLE_VERSIONS,
     SCHEMA_VERSION,
     SEQUENCE_CHUNK,
     SEQUENCE_COLUMNS,
     SEQUENCE_GROUP,
     SHARDS_GROUP,
     Column,
+    stored_name,
 )
+from mob_builder.store.text import encode_text
 
 #: Codec of every chunk we write. zstd's content checksum (xxhash of the decoded bytes, 4 bytes
 #: a chunk) makes any damaged chunk fail to decode instead of reading as wrong numbers. Chosen
@@ -77,7 +81,10 @@ def store_writes(store: object, what: str) -> Iterator[None]:
 
 
 def _location(root: zarr.Group) -> str:
-    return str(getattr(root.store, "root", None) or root.store)
+    """The store's location (a local path or URL, as :func:`store_location` gives it)."""
+    from mob_builder.store.reader import location_of
+
+    return location_of(root)
 
 
 def _fresh(root: zarr.Group) -> zarr.Group:
@@ -86,15 +93,17 @@ def _fresh(root: zarr.Group) -> zarr.Group:
     return zarr.open_group(store=root.store, path=root.path, mode="r+", zarr_format=3)
 
 
-def create_or_open_store(path: str | Path, spec: VoxelSpec) -> zarr.Group:
-    """Open the store at ``path`` for building, creating it if needed.
+def create_or_open_store(path: str | Path, spec: VoxelSpec, storage_options: dict | None = None) -> zarr.Group:
+    """Open the store at ``path`` (a local path or fsspec URL, see :mod:`mob_builder.store.location`)
+    for building, creating it (schema v2) if needed.
 
-    An existing store must have this schema version and the same voxel spec; mixing units
-    in one store is refused (build into another ``--out``).
+    An existing store must have a schema version this package reads (it is extended in its own
+    version: ``mob-builder upgrade`` rewrites v1 as v2) and the same voxel spec; mixing units in
+    one store is refused (build into another ``--out``).
     """
     path = str(path)
     try:
-        root = zarr.open_group(path, mode="a", zarr_format=3)
+        root = open_root(path, "a", storage_options)
     except OSError as exc:
         raise StoreWriteError.from_os_error(path, "the store's root group", exc) from exc
     except Exception as exc:
@@ -113,8 +122,9 @@ def create_or_open_store(path: str | Path, spec: VoxelSpec) -> zarr.Group:
             })
             root.require_group(SHARDS_GROUP)
         return root
-    if attrs[ATTR_VERSION] != SCHEMA_VERSION:
-        raise StoreError(f"{path}: schema version {attrs[ATTR_VERSION]}, this builder writes {SCHEMA_VERSION}")
+    if attrs[ATTR_VERSION] not in READABLE_VERSIONS:
+        raise StoreError(f"{path}: schema version {attrs[ATTR_VERSION]}, this builder writes "
+                         f"{', '.join(map(str, READABLE_VERSIONS))}")
     stored = attrs.get(ATTR_META, {}).get("voxel_spec", {})
     wanted = spec.to_dict()
     for key in ("unit", "padding", "fps"):
@@ -130,9 +140,9 @@ def write_array(group: zarr.Group, name: str, values: np.ndarray, dims: tuple[st
 
     Chunks of ``chunk_rows`` rows (fewer for a short array, at least 1) and whole trailing
     dimensions, all chunks in one shard file; checksummed :data:`COMPRESSOR`,
-    :data:`ARRAY_CONFIG`, dimension names ``dims``. ``dtype`` "str" (a schema column of text) is
-    one unsharded chunk of variable-length strings. ``units``/``doc`` become the ``units`` and
-    ``description`` attributes when given.
+    :data:`ARRAY_CONFIG`, dimension names ``dims``. ``dtype`` "str" (a text column of a schema v1
+    store, zarr-python's ``string`` type) is one unsharded chunk of variable-length strings.
+    ``units``/``doc`` become the ``units`` and ``description`` attributes when given.
     """
     rows = values.shape[0]
     if dtype == "str":
@@ -151,10 +161,16 @@ def write_array(group: zarr.Group, name: str, values: np.ndarray, dims: tuple[st
 
 
 def write_column(group: zarr.Group, column: Column, values: np.ndarray, chunk_rows: int,
-                 attrs: bool = True) -> zarr.Array:
+                 attrs: bool = True, version: int = SCHEMA_VERSION) -> zarr.Array:
     """:func:`write_array` of a schema column: its name, dtype and dimension names, and (with
-    ``attrs``) its units and meaning as attributes."""
+    ``attrs``) its units and meaning as attributes, as schema ``version`` stores it (a text column
+    of v2: ``<name>.utf8``, UTF-8 bytes ``[S, L]``, :mod:`mob_builder.store.text`)."""
     described = {"units": column.units, "doc": column.doc} if attrs else {}
+    if column.dtype == "str" and version >= 2:
+        if attrs:
+            described["doc"] = f"{column.doc} (UTF-8 bytes, zero-padded to the longest row)"
+        return write_array(group, stored_name(column.name, version), encode_text(values, column.name),
+                           column.dims + ("byte",), chunk_rows, "uint8", **described)
     return write_array(group, column.name, values, column.dims, chunk_rows, column.dtype, **described)
 
 
@@ -204,8 +220,11 @@ def sequence_rows(records: Sequence[SequenceRecord]) -> tuple[dict[str, np.ndarr
     return seq, frames, bits
 
 
-def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRecord]) -> dict:
-    """Write ``records`` as shard ``shards/<name>`` and return its index entry.
+def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRecord],
+                storage_options: dict | None = None) -> dict:
+    """Write ``records`` as shard ``shards/<name>`` of the store at ``store_path`` (a
+    :func:`~mob_builder.store.location.store_location`) in the store's schema version, and return
+    its index entry.
 
     Called by one task per shard. A leftover group of the same name (an interrupted earlier
     attempt) is replaced. The shard is not part of the store until the driver commits it.
@@ -214,11 +233,13 @@ def write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRec
     if not records:
         raise ValueError("a shard needs at least one sequence")
     with store_writes(store_path, f"shard {SHARDS_GROUP}/{name}"):
-        return _write_shard(store_path, name, records)
+        return _write_shard(store_path, name, records, storage_options)
 
 
-def _write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRecord]) -> dict:
-    root = zarr.open_group(str(store_path), mode="r+", zarr_format=3)
+def _write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRecord],
+                 storage_options: dict | None) -> dict:
+    root = open_root(str(store_path), "r+", storage_options)
+    version = int(root.attrs.asdict().get(ATTR_VERSION, SCHEMA_VERSION))
     shards = root.require_group(SHARDS_GROUP)
     if name in shards:
         del shards[name]
@@ -226,7 +247,7 @@ def _write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRe
     seq, frames, bits = sequence_rows(records)
     seq_group = group.create_group(SEQUENCE_GROUP)
     for column in SEQUENCE_COLUMNS:
-        write_column(seq_group, column, seq[column.name], SEQUENCE_CHUNK)
+        write_column(seq_group, column, seq[column.name], SEQUENCE_CHUNK, version=version)
     frame_group = group.create_group(FRAME_GROUP)
     for column in FRAME_COLUMNS:
         write_column(frame_group, column, frames[column.name], FRAME_CHUNK)
@@ -241,7 +262,10 @@ def _write_shard(store_path: str | Path, name: str, records: Sequence[SequenceRe
         "corpora": sorted({r.motion.corpus for r in records}),
         "created": now(),
     }
-    group.attrs.update({ATTR_SHARD: dict(entry, complete=True, all_chunks_stored=True)})  # written last
+    marker = dict(entry, complete=True, all_chunks_stored=True)
+    if version >= 2:  # v1 shards record no version (readers take an absent one as 1)
+        marker["schema_version"] = version
+    group.attrs.update({ATTR_SHARD: marker})  # written last
     return entry
 
 
@@ -303,7 +327,7 @@ def remove_orphans(root: zarr.Group, lock: StoreLock) -> list[str]:
     """
     if not lock.exclusive:
         return []
-    if not lock.held or lock.path != lock_file(_location(root)):
+    if not lock.held or lock.location != _location(root):
         raise StoreError(f"{_location(root)}: leftover shards may only be removed while holding the writer lock")
     with store_writes(_location(root), "removing leftover shards"):
         root = _fresh(root)
