@@ -145,18 +145,19 @@ def write_array(group: zarr.Group, name: str, values: np.ndarray, dims: tuple[st
     ``units``/``doc`` become the ``units`` and ``description`` attributes when given.
     """
     rows = values.shape[0]
+    # attributes go in with the metadata: one zarr.json write per array (a request each, on S3)
+    described = {"units": units or "", "description": doc or ""} if units is not None or doc is not None else None
     if dtype == "str":
         array = group.create_array(name, shape=(rows,), dtype=str, chunks=(max(rows, 1),), compressors=COMPRESSOR,
-                                   dimension_names=dims, config=ARRAY_CONFIG)
+                                   dimension_names=dims, config=ARRAY_CONFIG, attributes=described)
     else:
         chunks = (max(min(rows, chunk_rows), 1),) + values.shape[1:]
         shards = (chunks[0] * max(1, math.ceil(rows / chunks[0])),) + values.shape[1:]
         array = group.create_array(name, shape=values.shape, dtype=dtype or values.dtype, chunks=chunks,
-                                   shards=shards, compressors=COMPRESSOR, dimension_names=dims, config=ARRAY_CONFIG)
+                                   shards=shards, compressors=COMPRESSOR, dimension_names=dims, config=ARRAY_CONFIG,
+                                   attributes=described)
     if rows:
         array[...] = values
-    if units is not None or doc is not None:
-        array.attrs.update({"units": units or "", "description": doc or ""})
     return array
 
 
