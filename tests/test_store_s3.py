@@ -64,6 +64,8 @@ def _index(fs, url: str) -> list[str]:
     return [e["name"] for e in attrs.get("mob_index", {}).get("shards", [])]
 
 
+@pytest.mark.s3
+@pytest.mark.slow
 def test_killed_ingest_resumes_then_windows_validate_and_training_read_s3(s3, tmp_path, monkeypatch):
     import s3fs
 
