@@ -337,7 +337,7 @@ def info(
 
 @app.command()
 def render(
-    store: Annotated[Path, typer.Argument(help="Store to read.")],
+    store: Annotated[str, typer.Argument(help=f"Store to read: {STORE_HELP}.")],
     sequence: Annotated[str | None, typer.Option(help="Sequence id (see `info --json`); default: the first.")] = None,
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("sequence.png"),
 ) -> None:
@@ -346,7 +346,7 @@ def render(
     from mob_builder.store.reader import MobStore
 
     try:
-        reader = MobStore(str(store))
+        reader = MobStore(store)
         if not len(reader):
             raise MobError(f"{store}: the store holds no sequences")
         shard, row = reader.find(sequence) if sequence else (reader.shard_names[0], 0)

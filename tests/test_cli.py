@@ -93,7 +93,7 @@ def test_ingest_flags_make_one_build_options(monkeypatch, tmp_path):
     assert seen["args"][3] == BuildOptions(
         spec=VoxelSpec(unit=0.05, padding=0.1), body_model="mannequin", shard_size=7, test_fraction=0.25,
         mirror=True, max_seconds=None, retry_failed=True, lock_timeout=3.0, workers=0, progress=False)
-    assert seen["args"][:3] == (tmp_path, Path("mob.zarr"), "amass")
+    assert seen["args"][:3] == (tmp_path, str(Path("mob.zarr").resolve()), "amass")  # store_location's
     assert seen["kwargs"] == {"limit": 5, "corpus_options": {}}
 
 

@@ -81,7 +81,7 @@ def test_store_records_provenance(small_store):
 
 def test_schema_table_lists_every_array():
     table = schema_table()
-    for name in ("sequence/occ_origin", "frame/poses", "occupancy/bits", "sequence/source_sha256"):
+    for name in ("sequence/occ_origin", "frame/poses", "occupancy/bits", "sequence/source_sha256.utf8"):
         assert f"`{name}`" in table
 
 

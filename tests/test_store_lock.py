@@ -34,14 +34,14 @@ from pathlib import Path
 import pipeline.tasks as tasks
 flags, mode = Path(os.environ["MOB_TEST_FLAGS"]), os.environ["MOB_TEST_MODE"]
 write_shard = tasks.write_shard
-def hooked(store, name, records):
+def hooked(store, name, records, *rest):
     if mode == "barrier":
         (flags / f"ready-{os.getpid()}").touch()
         deadline = time.time() + 60
         while len(list(flags.glob("ready-*"))) < 2 and not (flags / "go").exists() and time.time() < deadline:
             time.sleep(0.02)
-        return write_shard(store, name, records)
-    entry = write_shard(store, name, records)
+        return write_shard(store, name, records, *rest)
+    entry = write_shard(store, name, records, *rest)
     (flags / "written").touch()
     time.sleep(600)
 tasks.write_shard = hooked
