@@ -9,6 +9,6 @@ world frame z up), the form ``canonical_occupancy`` and the field look up.
   volume: from a dense array, a saved ``.npz`` or a MOB sequence), saving and loading.
 """
 
-from mob_builder.scene.base import MAX_SCENE_VOXELS, SCENE_FORMAT, Scene, SceneError, StaticScene, load_scene
+from mob_builder.scene.base import SCENE_FORMAT, MAX_SCENE_VOXELS, Scene, SceneError, StaticScene, load_scene
 
 __all__ = ["SCENE_FORMAT", "MAX_SCENE_VOXELS", "Scene", "SceneError", "StaticScene", "load_scene"]
