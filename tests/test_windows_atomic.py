@@ -145,10 +145,10 @@ def test_a_failed_shard_switches_no_rebuilt_windows(store, monkeypatch):
     second = index(store)[1]["name"]
     real = pipeline_windows.build_shard_windows
 
-    def fail_second(path, shard, soft=False):
+    def fail_second(path, shard, soft=False, *rest):
         if shard == second:
             raise ValueError("boom")
-        return real(path, shard, soft)
+        return real(path, shard, soft, *rest)
     monkeypatch.setattr(pipeline_windows, "build_shard_windows", fail_second)
     with pytest.raises(StoreError, match=f"{second}.*boom"):
         build_windows(str(store), workers=0, progress=False, force=True, soft_contacts=True)
