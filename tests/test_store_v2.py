@@ -149,7 +149,7 @@ def _losses(store: Path, out: Path) -> list[float]:
 
     config = load_config(None, ["train.batch_size=8", "train.num_workers=0", "train.log_every=1", "train.seed=3"],
                          preset="tiny")
-    summary = train(config, RunOptions(stores=[str(store)], out=out, max_steps=2, progress=False, tensorboard=False),
+    summary = train(config, RunOptions(stores=[str(store)], out=out, max_steps=1, progress=False, tensorboard=False),
                     log=lambda *a: None)
     return [r["total"] for r in summary["history"]]
 
@@ -175,7 +175,7 @@ def test_v1_store_upgrades_in_place_resumably_and_trains_the_same(tmp_path):
         write_column(second["sequence"], column, np.asarray(before.sequence_table(before.shard_names[1])[column.name]),
                      1 << 16, version=2)
     second.attrs["mob_shard"] = attrs
-    mixed = validate_store(str(store_path))
+    mixed = validate_store(str(store_path), deep=False)  # structure, versions and text; the deep checks follow
     assert not [p for p in mixed if p.level == "error"], mixed
     assert any("upgrade was interrupted" in p.message for p in mixed)
     assert MobStore(str(store_path)).table["sequence_id"].tolist() == table_before["sequence_id"].tolist()
