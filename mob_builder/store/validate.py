@@ -132,10 +132,11 @@ def read_arrays(group, names: Iterable[str], where: str, require_all_chunks: boo
     for name in names:
         at = f"{where}/{name}"
         try:
-            if name not in group:
+            try:  # one metadata read, not a membership test and then a read (each a request on S3)
+                array = group[name]
+            except KeyError:
                 out.problems.append(Problem("error", at, "missing"))
                 continue
-            array = group[name]
             damage = stored_chunk_problem(array, require_all_chunks)
             if damage:
                 out.problems.append(Problem("error", at, f"cannot read: {damage}"))
