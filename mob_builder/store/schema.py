@@ -114,7 +114,7 @@ class Column:
 
 
 SEQUENCE_COLUMNS: tuple[Column, ...] = (
-    Column("sequence_id", "str", (), ("sequence",), "", "unique id: '<corpus>/<source_path>#<person>', '~mirror' appended for mirrored copies"),
+    Column("sequence_id", "str", (), ("sequence",), "", "unique id: '<corpus>/<source_path>#<person>', '@<first frame slot>' appended to each run of a capture split at a long gap, '~mirror' to mirrored copies"),
     Column("corpus", "str", (), ("sequence",), "", "corpus name, e.g. 'amass'"),
     Column("source_path", "str", (), ("sequence",), "", "source file, relative to the corpus root"),
     Column("source_sha256", "str", (), ("sequence",), "", "sha256 of the source file's bytes"),
