@@ -5,8 +5,8 @@ including those inside functions):
 * only ``pipeline/`` imports dask (and distributed);
 * ``mob_builder`` never imports ``pipeline`` or ``hoi_controller``;
 * ``hoi_controller`` imports of ``mob_builder`` are limited to its contract with the builder:
-  ``conventions``, ``errors``, ``rotations``, ``canonical`` and ``store`` (and the package's
-  ``__version__``).
+  ``conventions``, ``errors``, ``rotations``, ``canonical``, ``store``, ``scene`` and ``grid``
+  (and the package's ``__version__``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("mob_builder", "pipeline", "hoi_controller")
-CONTROLLER_MAY_USE = ("conventions", "errors", "rotations", "canonical", "store")
+CONTROLLER_MAY_USE = ("conventions", "errors", "rotations", "canonical", "store", "scene", "grid")
 
 
 def imports(path: Path, package: str | None = None) -> list[tuple[int, str]]:

@@ -1,0 +1,164 @@
+"""The ASGI app of ``hoi-serve`` (FastAPI): the WebSocket, the viewer page, health and metrics.
+
+Routes:
+
+* ``/ws``: the protocol (:mod:`hoi_controller.serve.protocol`), one session per connection;
+* ``/``: the three.js viewer (``static/``, no network needed: three.js is vendored);
+* ``/healthz``: ``{"ok": true, ...}`` while the tick loop runs;
+* ``/metrics``: sessions, agents, ticks, missed ticks, step latency p50/p99 (ms) and dropped
+  clients, as Prometheus text, or JSON with ``?format=json``;
+* ``/playback.json`` (``hoi-view`` only): the motion file and scene the viewer plays back.
+
+With a ``token`` the WebSocket and ``/metrics`` need it (``?token=`` or ``Authorization:
+Bearer``); the server refuses to bind beyond loopback without one (:func:`check_bind`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import ipaddress
+import math
+from pathlib import Path
+
+from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+from fastapi.staticfiles import StaticFiles
+
+from hoi_controller.serve.sessions import CLOSE_POLICY, CLOSE_TRY_LATER, SessionManager
+from mob_builder.errors import MobError
+
+STATIC = Path(__file__).resolve().parent / "static"
+
+
+class ServeError(MobError):
+    """A server that cannot start as asked (a non-loopback bind without a token...)."""
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(host: str, token: str | None) -> None:
+    """Refuse a bind beyond loopback without a token: anyone on the network could drive the GPU."""
+    if not is_loopback(host) and not token:
+        raise ServeError(f"--host {host} is not a loopback address: give --token (or MOB_SERVE_TOKEN) so that "
+                         "only clients that know it can connect")
+
+
+def _token_ok(expected: str | None, query: dict, headers) -> bool:
+    if not expected:
+        return True
+    given = query.get("token") or ""
+    auth = headers.get("authorization") or ""
+    if auth.lower().startswith("bearer "):
+        given = auth[7:]
+    return hmac.compare_digest(given.encode(), expected.encode())
+
+
+def metrics_snapshot(manager: SessionManager | None) -> dict:
+    """The numbers ``/metrics`` reports."""
+    if manager is None:
+        return {}
+    m = manager.ticker.metrics
+    return {"sessions": len(manager.sessions), "agents": manager.agent_count,
+            "realtime_agents": manager.ticker.realtime_agents, "ticks": m.ticks, "missed_ticks": m.missed_ticks,
+            "steps": m.steps, "dropped_clients": m.dropped_clients, "sessions_opened": m.sessions_opened,
+            "errors_sent": m.errors_sent, "step_latency": m.latency_percentiles()}
+
+
+def _prometheus(snapshot: dict) -> str:
+    lines = []
+    for key, value in snapshot.items():
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                lines.append(f"hoi_serve_step_latency_{sub} {v if math.isfinite(v) else 'NaN'}")
+        else:
+            lines.append(f"hoi_serve_{key} {value}")
+    return "\n".join(lines) + "\n"
+
+
+def create_app(manager: SessionManager | None, token: str | None = None, playback: dict | None = None) -> FastAPI:
+    """The app around ``manager`` (None: a viewer without a controller, for ``hoi-view``)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app):
+        task = asyncio.create_task(manager.ticker.run()) if manager is not None else None
+        try:
+            yield
+        finally:
+            if task is not None:
+                manager.ticker.stop()
+                await task
+                manager.ticker.close()
+
+    app = FastAPI(title="hoi-serve", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+
+    @app.get("/")
+    async def page():
+        return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+    @app.get("/healthz")
+    async def healthz():
+        if manager is None:
+            return {"ok": True, "mode": "view"}
+        return {"ok": True, "mode": "serve", "sessions": len(manager.sessions), "ticks": manager.ticker.metrics.ticks}
+
+    @app.get("/metrics")
+    async def metrics(request: Request, format: str = "prometheus"):
+        if not _token_ok(token, dict(request.query_params), request.headers):
+            return PlainTextResponse("token required\n", status_code=401)
+        snapshot = metrics_snapshot(manager)
+        if format == "json":
+            return JSONResponse(snapshot)
+        return PlainTextResponse(_prometheus(snapshot))
+
+    @app.get("/playback.json")
+    async def playback_json():
+        if playback is None:
+            return JSONResponse({"error": "this server is not playing a file back"}, status_code=404)
+        return JSONResponse(playback)
+
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket):
+        if manager is None:
+            await websocket.close(code=CLOSE_POLICY, reason="this server only plays a file back")
+            return
+        if not _token_ok(token, dict(websocket.query_params), websocket.headers):
+            await websocket.close(code=CLOSE_POLICY, reason="token required")
+            return
+        await websocket.accept()
+
+        async def send(text: str):
+            await websocket.send_text(text)
+
+        async def close(code: int, reason: str):
+            await websocket.close(code=code, reason=reason)
+
+        peer = f"{websocket.client.host}:{websocket.client.port}" if websocket.client else ""
+        session = manager.open(send, close, peer)
+        if session is None:
+            await websocket.close(code=CLOSE_TRY_LATER, reason=f"server full ({manager.limits.max_sessions} sessions)")
+            return
+        try:
+            while not session.closing:
+                event = await websocket.receive()
+                if event["type"] == "websocket.disconnect":
+                    break
+                data = event.get("text")
+                if data is None:
+                    data = event.get("bytes") or b""
+                await manager.handle(session, data)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            await manager.close(session)
+
+    return app

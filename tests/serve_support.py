@@ -1,0 +1,73 @@
+"""Helpers of the ``hoi-serve`` tests: a real uvicorn server on a loopback port in a thread, and
+a small synchronous client (the ``websockets`` library's own)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import threading
+import time
+from contextlib import contextmanager
+
+import uvicorn
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running_server(app, ws_max_size: int = 16 << 20):
+    """Serve ``app`` on 127.0.0.1 at a free port in a thread; yields ``(host:port, server)``."""
+    port = free_port()
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws_max_size=ws_max_size,
+                            lifespan="on", ws_ping_interval=None)
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("test server did not start")
+        time.sleep(0.02)
+    try:
+        yield f"127.0.0.1:{port}", server
+    finally:
+        server.should_exit = True
+        thread.join(timeout=20)
+
+
+def recv_json(ws, timeout: float = 10.0, skip=("frame",)) -> dict:
+    """The next message that is not of a type in ``skip``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        message = json.loads(ws.recv(timeout=max(0.01, deadline - time.monotonic())))
+        if message.get("type") not in skip:
+            return message
+
+
+def open_session(address: str, preset: str = "floor", agents: int = 1, mode: str = "realtime", spacing: float = 1.0):
+    """A connected sync client that said hello, set ``preset`` and added ``agents`` agents in a row;
+    returns ``(ws, agent ids)``."""
+    from websockets.sync.client import connect
+
+    ws = connect(f"ws://{address}/ws", max_size=None, open_timeout=20)
+    ws.send(json.dumps({"type": "hello", "version": 1, "mode": mode}))
+    assert recv_json(ws)["type"] == "welcome"
+    ws.send(json.dumps({"type": "scene", "preset": preset}))
+    assert recv_json(ws, timeout=30)["type"] == "scene_ready"
+    ids = []
+    if agents:
+        ws.send(json.dumps({"type": "add_agents", "agents": [
+            {"position": [spacing * (i - agents / 2), 0.0, 0.0], "heading": 0.0} for i in range(agents)]}))
+        reply = recv_json(ws, timeout=30)
+        assert reply["type"] == "agents_added", reply
+        ids = reply["agents"]
+    return ws, ids
+
+
+def run_async(coro):
+    return asyncio.new_event_loop().run_until_complete(coro)
