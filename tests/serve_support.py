@@ -49,12 +49,17 @@ def recv_json(ws, timeout: float = 10.0, skip=("frame",)) -> dict:
             return message
 
 
+def dial(address: str, query: str = ""):
+    """A sync WebSocket client connected to ``/ws`` (entered: the caller closes it, or uses ``with``)."""
+    from websockets.sync.client import connect
+
+    return connect(f"ws://{address}/ws{query}", max_size=None, open_timeout=20).__enter__()
+
+
 def open_session(address: str, preset: str = "floor", agents: int = 1, mode: str = "realtime", spacing: float = 1.0):
     """A connected sync client that said hello, set ``preset`` and added ``agents`` agents in a row;
     returns ``(ws, agent ids)``."""
-    from websockets.sync.client import connect
-
-    ws = connect(f"ws://{address}/ws", max_size=None, open_timeout=20)
+    ws = dial(address)
     ws.send(json.dumps({"type": "hello", "version": 1, "mode": mode}))
     assert recv_json(ws)["type"] == "welcome"
     ws.send(json.dumps({"type": "scene", "preset": preset}))

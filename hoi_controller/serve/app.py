@@ -19,7 +19,6 @@ import asyncio
 import contextlib
 import hmac
 import ipaddress
-import math
 from pathlib import Path
 
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
@@ -78,7 +77,7 @@ def _prometheus(snapshot: dict) -> str:
     for key, value in snapshot.items():
         if isinstance(value, dict):
             for sub, v in value.items():
-                lines.append(f"hoi_serve_step_latency_{sub} {v if math.isfinite(v) else 'NaN'}")
+                lines.append(f"hoi_serve_step_latency_{sub} {'NaN' if v is None else v}")
         else:
             lines.append(f"hoi_serve_{key} {value}")
     return "\n".join(lines) + "\n"
@@ -132,7 +131,7 @@ def create_app(manager: SessionManager | None, token: str | None = None, playbac
             await websocket.close(code=CLOSE_POLICY, reason="this server only plays a file back")
             return
         if not _token_ok(token, dict(websocket.query_params), websocket.headers):
-            await websocket.close(code=CLOSE_POLICY, reason="token required")
+            await websocket.close(code=CLOSE_POLICY, reason="token required")  # refused handshake: HTTP 403
             return
         await websocket.accept()
 

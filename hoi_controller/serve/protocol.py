@@ -36,7 +36,8 @@ RequestId = Union[Annotated[int, Field(ge=-(2**53), le=2**53)], Annotated[str, F
 
 
 class _Message(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: no coercion (true is not 1, "2" is not 2); JSON integers still pass as floats
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     id: RequestId = None
 
@@ -57,7 +58,7 @@ class Hello(_Message):
 class MeshUpload(BaseModel):
     """A mesh file sent inline: ``format`` (file suffix), ``data`` base64 of the file's bytes."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     format: Literal["obj", "ply", "stl", "off", "glb"]
     data: str = Field(min_length=1)
@@ -86,7 +87,7 @@ class AgentSpec(BaseModel):
     """One agent's start: standing at ``position [3]`` (m; z is the floor height under it)
     facing ``heading`` (rad about z, 0 = +x)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     position: Point
     heading: Annotated[Finite, Field(ge=-100.0, le=100.0)] = 0.0

@@ -86,6 +86,21 @@ def _dump(message: dict) -> str:
     return json.dumps({k: v for k, v in message.items() if v is not None or k == "id"}, separators=(",", ":"))
 
 
+def _peek(text: str | bytes) -> tuple[str | None, object]:
+    """``type`` and ``id`` of a frame that failed validation, when it is a JSON object that has them."""
+    try:
+        message = json.loads(text)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return None, None
+    if not isinstance(message, dict):
+        return None, None
+    kind, rid = message.get("type"), message.get("id")
+    kind = kind if isinstance(kind, str) and len(kind) <= 32 else None
+    rid = rid if (isinstance(rid, int) and not isinstance(rid, bool) and abs(rid) <= 2**53) or (
+        isinstance(rid, str) and len(rid) <= 64) else None
+    return kind, rid
+
+
 class Session:
     """One client: its send queue and sender task, state, agents and (step mode) engine.
 
@@ -219,6 +234,8 @@ class SessionManager:
             request, request_id = message.type, message.id
             await self._dispatch(session, message)
         except ProtocolError as exc:
+            if request is None:  # unparsed: still echo its type and id where they can be read
+                request, request_id = _peek(text)
             session.error(exc.field, exc.message, request, request_id)
         except (MobError, ValueError, IndexError, KeyError) as exc:  # the engine refused it
             session.error("", f"{type(exc).__name__}: {exc}", request, request_id)
@@ -305,8 +322,8 @@ class SessionManager:
         if self.agent_count + n > self.limits.max_agents:
             raise ProtocolError("agents", f"the server holds {self.agent_count} agents; {n} more is over its "
                                 f"limit of {self.limits.max_agents}")
-        positions = torch.tensor([a.position for a in message.agents], dtype=torch.float32)
-        headings = torch.tensor([a.heading for a in message.agents], dtype=torch.float32)
+        positions = np.asarray([a.position for a in message.agents], dtype=np.float64)
+        headings = np.asarray([a.heading for a in message.agents], dtype=np.float64)
         scene = session.scene
 
         def add():

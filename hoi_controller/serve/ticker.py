@@ -85,10 +85,10 @@ class Metrics:
     errors_sent: int = 0
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
 
-    def latency_percentiles(self) -> dict[str, float]:
-        """p50 / p99 / max of the recent engine step latencies, in milliseconds (NaN before any)."""
+    def latency_percentiles(self) -> dict[str, float | None]:
+        """p50 / p99 / max of the recent engine step latencies, in milliseconds (None before any)."""
         if not self.latencies:
-            return {"p50_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan")}
+            return {"p50_ms": None, "p99_ms": None, "max_ms": None}
         values = np.asarray(self.latencies) * 1e3
         return {"p50_ms": float(np.percentile(values, 50)), "p99_ms": float(np.percentile(values, 99)),
                 "max_ms": float(values.max())}
