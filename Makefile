@@ -7,7 +7,7 @@ DEMO_DIR ?= demo_corpus
 DEMO_N ?= 24
 WORKERS ?= 2
 
-.PHONY: install mob test bench clean
+.PHONY: install install-browser mob test bench clean
 
 $(BIN)/.installed: pyproject.toml constraints-cpu.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,10 @@ $(BIN)/.installed: pyproject.toml constraints-cpu.txt
 	touch $@
 
 install: $(BIN)/.installed
+
+# Debian's Chromium for the viewer's browser test (tests/test_serve_browser.py); needs root.
+install-browser:
+	command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium >/dev/null)
 
 # With MOB_DATA_ROOT set, build every corpus found there per manifests/mob.yaml;
 # otherwise generate the embedded demo corpus (AMASS format) and build that.
@@ -39,6 +43,7 @@ bench: install
 	$(BIN)/python bench/loader.py
 	$(BIN)/python bench/train_step.py
 	$(BIN)/python bench/chair_iou.py
+	$(BIN)/python bench/serve.py
 
 clean:
 	rm -rf $(STORE) $(DEMO_DIR) runs .pytest_cache

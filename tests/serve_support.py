@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 import threading
 import time
 from contextlib import contextmanager
@@ -13,20 +12,20 @@ from contextlib import contextmanager
 import uvicorn
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def running_server(app, ws_max_size: int = 16 << 20):
-    """Serve ``app`` on 127.0.0.1 at a free port in a thread; yields ``(host:port, server)``."""
-    port = free_port()
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", ws_max_size=ws_max_size,
-                            lifespan="on", ws_ping_interval=None)
+    """Serve ``app`` on 127.0.0.1 at a free port in a thread, as ``hoi-serve`` does (its listening
+    socket, its send buffer size); yields ``(host:port, server)``."""
+    from hoi_controller.serve.app import listening_socket
+    from hoi_controller.serve.sessions import ServeLimits
+
+    manager = getattr(app.state, "manager", None)
+    limits = manager.limits if manager is not None else ServeLimits()
+    sock = listening_socket("127.0.0.1", 0, limits.send_buffer_bytes)
+    port = sock.getsockname()[1]
+    config = uvicorn.Config(app, log_level="warning", ws_max_size=ws_max_size, lifespan="on", ws_ping_interval=None)
     server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.monotonic() + 20
     while not server.started:
@@ -38,6 +37,7 @@ def running_server(app, ws_max_size: int = 16 << 20):
     finally:
         server.should_exit = True
         thread.join(timeout=20)
+        sock.close()
 
 
 def recv_json(ws, timeout: float = 10.0, skip=("frame",)) -> dict:

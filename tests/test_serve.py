@@ -69,7 +69,7 @@ def test_a_realtime_session_gets_frames_of_its_own_agents_at_10_hz(server):
         centres = np.asarray(scene["view_origin"]) + (cells + 0.5) * scene["view_unit"]
         high = centres[centres[:, 2] > 1.0]
         assert len(high) and np.allclose(np.hypot(high[:, 0], high[:, 1]), 2.5, atol=0.45)
-        with open_session(server, agents=2)[0] as other:  # a second session's agents are not ours
+        with open_session(server, agents=2)[0]:  # a second session's agents are not ours
             ws.send(json.dumps({"type": "add_agents", "agents": [{"position": [0.5, 0.5, 0.0], "heading": 1.0}]}))
             mine = recv_json(ws)["agents"]
             frames, start = [], time.monotonic()
@@ -132,8 +132,7 @@ def test_step_mode_replays_the_engine_exactly(server, checkpoint):
 def test_a_bad_frame_gets_an_error_naming_its_field_and_the_session_goes_on(server, message, field):
     ws, ids = open_session(server, agents=1)
     with ws:
-        text = json.dumps(message).replace("NaN", "NaN")  # json.dumps writes NaN, which pydantic must refuse
-        ws.send(json.dumps({**message, "id": 41}) if "nan" not in text.lower() else text)
+        ws.send(json.dumps({**message, "id": 41}))  # json.dumps writes NaN, which the protocol must refuse
         error = recv_json(ws)
         assert error["type"] == "error" and error["field"] == field, error
         assert error["message"]

@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import hmac
 import ipaddress
+import socket
 from pathlib import Path
 
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
@@ -51,6 +52,20 @@ def check_bind(host: str, token: str | None) -> None:
                          "only clients that know it can connect")
 
 
+def listening_socket(host: str, port: int, send_buffer_bytes: int) -> socket.socket:
+    """A bound, listening TCP socket whose accepted connections get ``send_buffer_bytes`` of kernel
+    send buffer (Linux copies SO_SNDBUF to them): loopback's autotuned buffers hold megabytes, which
+    would hide a stalled client from its send queue for minutes."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
+    sock.bind((host, port))
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
 def _token_ok(expected: str | None, query: dict, headers) -> bool:
     if not expected:
         return True
@@ -68,6 +83,7 @@ def metrics_snapshot(manager: SessionManager | None) -> dict:
     m = manager.ticker.metrics
     return {"sessions": len(manager.sessions), "agents": manager.agent_count,
             "realtime_agents": manager.ticker.realtime_agents, "ticks": m.ticks, "missed_ticks": m.missed_ticks,
+            "missed_ticks_engine": m.missed_ticks_engine,
             "steps": m.steps, "dropped_clients": m.dropped_clients, "sessions_opened": m.sessions_opened,
             "errors_sent": m.errors_sent, "step_latency": m.latency_percentiles()}
 
@@ -98,6 +114,7 @@ def create_app(manager: SessionManager | None, token: str | None = None, playbac
                 manager.ticker.close()
 
     app = FastAPI(title="hoi-serve", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+    app.state.manager = manager
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/")

@@ -55,7 +55,7 @@ def serve(
     on ws://HOST:PORT/ws (README "hoi-serve"). Stop with Ctrl-C."""
     import uvicorn
 
-    from hoi_controller.serve.app import check_bind
+    from hoi_controller.serve.app import check_bind, listening_socket
     from hoi_controller.serve.sessions import ServeLimits
 
     token = token or os.environ.get("MOB_SERVE_TOKEN") or None
@@ -70,9 +70,14 @@ def serve(
         app = build_server(checkpoint, device=device, store=store, token=token, limits=limits)
     except MobError as exc:
         _fail(str(exc))
+    try:
+        sock = listening_socket(host, port, limits.send_buffer_bytes)
+    except OSError as exc:
+        _fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}")
     typer.echo(f"hoi-serve: {checkpoint} on {device}; viewer at http://{host}:{port}/")
-    uvicorn.run(app, host=host, port=port, log_level="warning", ws_max_size=limits.max_message_bytes + 1024,
-                ws_ping_interval=20.0, ws_ping_timeout=20.0)
+    config = uvicorn.Config(app, log_level="warning", ws_max_size=limits.max_message_bytes + 1024,
+                            ws_ping_interval=20.0, ws_ping_timeout=20.0)
+    uvicorn.Server(config).run(sockets=[sock])
 
 
 @view_app.command()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import time
 import uuid
 from dataclasses import asdict, dataclass
 from typing import Awaitable, Callable
@@ -61,6 +62,8 @@ class ServeLimits:
     max_sessions: int = 64
     max_agents: int = 4096  # all sessions together
     send_queue_frames: int = 20  # frames waiting for a client before it is dropped
+    stall_seconds: float = 3.0  # ... or one send blocked this long while frames wait
+    send_buffer_bytes: int = 256 << 10  # kernel send buffer per connection (SO_SNDBUF), so stalls show soon
 
     def as_protocol(self) -> Limits:
         return Limits(**asdict(self))
@@ -118,6 +121,7 @@ class Session:
         self.engine = None  # step mode only
         self.steps = 0
         self.closing: str | None = None
+        self.sending_since: float | None = None  # monotonic time the current send began
         self.lock = asyncio.Lock()  # one engine-changing request of this session at a time
         self.sender = asyncio.create_task(self._drain())
 
@@ -125,7 +129,9 @@ class Session:
         try:
             while True:
                 text = await self.queue.get()
+                self.sending_since = time.monotonic()
                 await self._send(text)
+                self.sending_since = None
         except asyncio.CancelledError:
             raise
         except Exception:  # the transport is gone: the receive loop ends the session
@@ -134,6 +140,10 @@ class Session:
     def offer(self, text: str) -> bool:
         """Queue ``text`` for the client without waiting; a full queue drops the client."""
         if self.closing:
+            return False
+        stalled = self.sending_since is not None and time.monotonic() - self.sending_since
+        if stalled and stalled > self.manager.limits.stall_seconds:
+            self.drop(f"client too slow: one frame unsent for {stalled:.1f} s")
             return False
         try:
             self.queue.put_nowait(text)

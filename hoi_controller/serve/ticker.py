@@ -79,6 +79,9 @@ class Metrics:
 
     ticks: int = 0
     missed_ticks: int = 0
+    # of those, ticks missed while the engine's own step took longer than a tick (the controller
+    # is too slow for this many agents on this device; the rest are the server's fault)
+    missed_ticks_engine: int = 0
     steps: int = 0
     dropped_clients: int = 0
     sessions_opened: int = 0
@@ -132,6 +135,7 @@ class Ticker:
         due = loop.time()
         while not self._stopped.is_set():
             due += self.period
+            latency = 0.0
             if self.realtime_agents > 0:
                 arrays, latency = await self.call(self._step)
                 self.metrics.latencies.append(latency)
@@ -142,6 +146,8 @@ class Ticker:
             if now > due:  # this tick ran into the next one's slot: skip to the next due time ahead
                 skipped = int((now - due) // self.period) + 1
                 self.metrics.missed_ticks += skipped
+                if latency > self.period:
+                    self.metrics.missed_ticks_engine += skipped
                 self.metrics.ticks += skipped - 1
                 due += skipped * self.period
             try:

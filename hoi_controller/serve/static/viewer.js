@@ -11,6 +11,13 @@ const params = new URLSearchParams(location.search);
 const $ = (id) => document.getElementById(id);
 const state = { frames: 0, agents: new Map(), parents: [], selected: null, scene: null, mode: 'connecting' };
 window.hoiViewer = state;  // for tests and the console
+// where agent `id`'s pelvis is on the screen, in CSS pixels (null if unknown)
+state.screenOf = (id) => {
+  const a = state.agents.get(id);
+  if (!a) return null;
+  const p = new THREE.Vector3(...a.root).project(camera);
+  return [(p.x + 1) / 2 * window.innerWidth, (1 - p.y) / 2 * window.innerHeight];
+};
 window.addEventListener('error', (e) => { $('error').textContent = `page error: ${e.message}`; });
 
 // --- three.js scene -------------------------------------------------------------------------
@@ -183,6 +190,8 @@ function connect() {
       const sel = state.agents.get(state.selected);
       $('status').textContent = `scene ${state.scene}  t ${msg.t.toFixed(1)} s\nagents ${msg.agents.length}` +
         (sel ? `  root ${sel.root.map((v) => v.toFixed(2)).join(' ')}` : '');
+    } else if (msg.type === 'ack') {
+      state.acked = (state.acked ?? 0) + 1;
     } else if (msg.type === 'error') {
       $('error').textContent = `${msg.request ?? ''} ${msg.field}: ${msg.message}`;
     }

@@ -1,0 +1,168 @@
+"""Agents served in real time at 10 Hz: the engine alone against the whole server, same run.
+
+Run: ``python bench/serve.py [--config paper|tiny] [--agents 16,32,64,128] [--seconds 5]
+[--agents-per-session 4] [--device auto]``.
+
+For each agent count N: the baseline is ``RolloutEngine.step()`` called directly on N standing
+agents with root goals (p50 / p99 ms over the run); then a real ``hoi-serve`` app on a loopback
+port with N / agents-per-session WebSocket sessions receiving their frames for ``--seconds``:
+the server's step latency p50 / p99 (the same engine call, plus the fan-out and the network),
+missed ticks, and the frame rate the clients saw. N counts as served in real time when no tick
+was missed and every session kept 10 Hz. The controller is freshly initialised (speed does not
+depend on the weights); the scene is the ``floor`` preset. Goal (issue 15): 64 agents with the
+paper config on this CPU, 10,000 on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hoi_controller.config import load_config
+from hoi_controller.data import load_stats
+from hoi_controller.model import Controller
+from hoi_controller.policy import Policy
+from hoi_controller.rollout import RolloutEngine, standing_start
+from hoi_controller.serve.app import create_app, listening_socket
+from hoi_controller.serve.scenes import SceneCatalog, floor_scene
+from hoi_controller.serve.sessions import ServeLimits, SessionManager
+from hoi_controller.serve.ticker import TICK_HZ, Backend, Ticker
+
+
+def fresh_policy(config_name: str, store: Path, device: torch.device) -> Policy:
+    config = load_config(None, [], preset=config_name)
+    torch.manual_seed(0)
+    controller = Controller(config.model, load_stats([str(store)])).to(device).eval()
+    return Policy(controller=controller, config=config, source=f"fresh {config_name}", sha256="")
+
+
+def grid_positions(n: int, spacing: float = 0.6) -> np.ndarray:
+    side = int(np.ceil(np.sqrt(n)))
+    k = np.arange(n)
+    return np.stack([(k % side - side / 2) * spacing, (k // side - side / 2) * spacing, np.zeros(n)], axis=1)
+
+
+def engine_alone(policy: Policy, device, n: int, seconds: float) -> tuple[float, float]:
+    """p50 / p99 ms of ``step()`` on ``n`` agents, called back to back for about ``seconds``."""
+    engine = RolloutEngine(policy, device=device, seed=0)
+    ids = engine.add_agents(standing_start(grid_positions(n), 0.0), floor_scene())
+    mask = torch.zeros(n, 5, dtype=torch.bool)
+    mask[:, 0] = True
+    engine.set_goal(ids, torch.tensor([[[4.0, 4.0, 0.9]] * 5] * n), mask)
+    engine.step()
+    times, start = [], time.perf_counter()
+    while time.perf_counter() - start < seconds or len(times) < 5:
+        t = time.perf_counter()
+        engine.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t)
+    return float(np.percentile(times, 50) * 1e3), float(np.percentile(times, 99) * 1e3)
+
+
+async def clients(address: str, n: int, per_session: int, seconds: float, metrics) -> tuple[list[int], int]:
+    """Open ceil(n / per_session) sessions placing ``n`` agents; the frames each received in the
+    ``seconds`` after all were placed, and the ticks the server missed meanwhile."""
+    from websockets.asyncio.client import connect
+
+    counts, ready, go = [], [], asyncio.Event()
+
+    async def session(index: int, agents: np.ndarray):
+        async with connect(f"ws://{address}/ws", max_size=None, open_timeout=120) as ws:
+            for message in ({"type": "hello", "version": 1}, {"type": "scene", "preset": "floor"},
+                            {"type": "add_agents", "agents": [{"position": p.tolist()} for p in agents]}):
+                await ws.send(json.dumps(message))
+                while json.loads(await ws.recv())["type"] == "frame":
+                    pass
+            ready.append(index)
+            await go.wait()
+            count, end = 0, time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    text = await asyncio.wait_for(ws.recv(), max(0.01, end - time.monotonic()))
+                except asyncio.TimeoutError:
+                    break
+                count += text.startswith('{"type":"frame"')
+            counts.append(count)
+
+    positions = grid_positions(n)
+    tasks = [asyncio.create_task(session(i, positions[i:i + per_session])) for i in range(0, n, per_session)]
+    while len(ready) < len(tasks):
+        await asyncio.sleep(0.05)
+    missed = metrics.missed_ticks
+    metrics.latencies.clear()
+    go.set()
+    await asyncio.gather(*tasks)
+    return counts, metrics.missed_ticks - missed
+
+
+def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> dict:
+    import threading
+
+    import uvicorn
+
+    limits = ServeLimits(max_agents=max(n, 1), max_sessions=n // per_session + 2, max_agents_per_session=per_session)
+    ticker = Ticker(Backend(lambda: RolloutEngine(policy, device=device, seed=0), standing_start), on_step=None)
+    manager = SessionManager(ticker, SceneCatalog(), limits)
+    sock = listening_socket("127.0.0.1", 0, limits.send_buffer_bytes)
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(create_app(manager), log_level="warning", ws_ping_interval=None))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    while not server.started:
+        time.sleep(0.02)
+    try:
+        counts, missed = asyncio.run(clients(f"127.0.0.1:{port}", n, per_session, seconds, ticker.metrics))
+        latency = ticker.metrics.latency_percentiles()
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+        sock.close()
+    rate = min(counts) / seconds if counts else 0.0
+    return {"p50": latency["p50_ms"], "p99": latency["p99_ms"], "missed": missed, "rate": rate,
+            "realtime": missed == 0 and rate >= 0.95 * TICK_HZ}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="paper", choices=["paper", "tiny"])
+    parser.add_argument("--agents", default="16,32,64,128", help="comma-separated agent counts")
+    parser.add_argument("--agents-per-session", type=int, default=4)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--store", type=Path, help="a MOB store with statistics (default: a small demo store)")
+    parser.add_argument("--device", default="auto")
+    args = parser.parse_args()
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    if args.store is None:
+        from bench.train_step import demo_store
+
+        args.store = demo_store(Path(tempfile.mkdtemp(prefix="mob-serve-bench-")))
+    policy = fresh_policy(args.config, args.store, device)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"hoi-serve at {TICK_HZ:.0f} Hz, config {args.config} ({policy.controller.num_parameters() / 1e6:.1f} M "
+          f"parameters), {args.agents_per_session} agents per session, {args.seconds:.0f} s per row, {name}")
+    print(f"| {'agents':>6} | {'engine p50 ms':>13} | {'engine p99 ms':>13} | {'served p50 ms':>13} | "
+          f"{'served p99 ms':>13} | {'served/engine p50':>17} | {'missed ticks':>12} | {'client Hz':>9} | real time |")
+    print("|" + "|".join("-" * (w + 2) for w in (6, 13, 13, 13, 13, 17, 12, 9, 9)) + "|")
+    best = 0
+    for n in [int(v) for v in args.agents.split(",")]:
+        e50, e99 = engine_alone(policy, device, n, min(args.seconds, 3.0))
+        s = served(policy, device, n, args.agents_per_session, args.seconds)
+        best = n if s["realtime"] else best
+        print(f"| {n:>6} | {e50:>13.1f} | {e99:>13.1f} | {s['p50']:>13.1f} | {s['p99']:>13.1f} | "
+              f"{s['p50'] / e50:>16.2f}x | {s['missed']:>12} | {s['rate']:>9.1f} | {'yes' if s['realtime'] else 'no':>9} |",
+              flush=True)
+    print(f"most agents served in real time: {best if best else 'none of those tried'}; goal: 64 (paper config, CPU), "
+          "10,000 on a GPU")
+
+
+if __name__ == "__main__":
+    main()
