@@ -66,9 +66,10 @@ async def _session(address: str, index: int, agents: int, record: dict, stop: as
             {"position": [x + 0.25 * k, y, 0.0], "heading": 0.0} for k in range(agents)]})
         if stall:
             record["stalled_at"] = time.monotonic()
-            await stop.wait()  # never reads until the end, then drains what was buffered
+            await stop.wait()  # never reads until the end, then drains what was buffered (if not dropped: 20 s)
             try:
-                while True:
+                end = time.monotonic() + 20
+                while time.monotonic() < end:
                     await asyncio.wait_for(ws.recv(), 10)
             except Exception:
                 pass
@@ -108,7 +109,9 @@ async def _soak(address: str, metrics) -> dict:
 
 
 def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is_dropped(checkpoint):
-    limits = ServeLimits(max_agents_per_session=STALLED_AGENTS, max_sessions=SESSIONS + 2, max_agents=1024)
+    # small send buffers and a 2 s stall limit: the drop shows within the run even at a low frame rate
+    limits = ServeLimits(max_agents_per_session=STALLED_AGENTS, max_sessions=SESSIONS + 2, max_agents=1024,
+                         send_buffer_bytes=64 << 10, stall_seconds=2.0)
     app = build_server(str(checkpoint), limits=limits)
     metrics = app.state.manager.ticker.metrics
     with running_server(app) as (address, _):
