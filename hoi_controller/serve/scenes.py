@@ -11,7 +11,7 @@ solid to the controller, so each covers the space agents walk in):
 * ``floor``: an open 12 m x 12 m floor;
 * ``pillars``: the same floor with a ring of six 40 cm x 40 cm x 2 m pillars 2.5 m from the centre.
 
-The scene sources of :func:`mob_builder.scene.load_scene_source` (its presets, meshes) are used
+The scene sources of ``mob_builder.scene.load_scene_source`` (its presets, meshes) are used
 when that loader is present.
 """
 
@@ -70,7 +70,7 @@ BUILTIN_PRESETS = {"floor": floor_scene, "pillars": pillars_scene}
 
 
 def _source_loader():
-    """:func:`mob_builder.scene.load_scene_source` when this build has it, else None."""
+    """``mob_builder.scene.load_scene_source`` when this build has it, else None."""
     import mob_builder.scene as scene_package
 
     return getattr(scene_package, "load_scene_source", None)
