@@ -91,12 +91,13 @@ class SceneCatalog:
         self._store = None
 
     def presets(self) -> list[str]:
+        """The built-in presets, then :mod:`mob_builder.scene`'s (dynamic ones among them)."""
         names = list(BUILTIN_PRESETS)
-        loader = _source_loader()
-        extra = getattr(loader, "presets", None) if loader is not None else None
-        if callable(extra):
-            names += [n for n in extra() if n not in names]
-        return names
+        try:
+            from mob_builder.scene.yaml_scene import PRESETS
+        except ImportError:  # a build without the scene sources
+            return names
+        return names + sorted(n for n in PRESETS if n not in names)
 
     def resolve(self, request: SetScene) -> Scene:
         """The scene ``request`` asks for (blocking: callers run it off the event loop)."""

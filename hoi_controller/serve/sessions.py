@@ -165,8 +165,8 @@ class Session:
     async def _shutdown(self, code: int, reason: str) -> None:
         self.sender.cancel()
         await self.manager.close(self)  # its agents leave the engine now, not when the socket ends
-        try:  # a stalled client's transport may never take the close frame: don't wait on it
-            await asyncio.wait_for(self._close(code, reason[:120]), timeout=2.0)
+        try:  # its own task: a stalled client's close frame waits for it alone (uvicorn times it out)
+            await self._close(code, reason[:120])
         except Exception:
             pass
 
