@@ -9,7 +9,8 @@ no Python loop over agents; loops run only over the distinct scenes of the batch
 3. :meth:`Controller.predict <hoi_controller.model.Controller.predict>` with Gaussian noise
    (``noise_scale``; 0 = the mean motion) and field regulation on the scene volumes;
 4. :func:`~mob_builder.canonical.features.advance`: the predicted next state moves the agent
-   (root velocity and heading) and becomes its state and history;
+   (root velocity and heading) and becomes its state and history, its foot contacts recomputed
+   with the body's foot rest heights and the policy's contact rule, as in training;
 5. goals: reached (mean distance of the goal's joints under its radius) -> the next waypoint,
    or hold in place (the agent idles until it is given another goal); time limits.
 
@@ -73,6 +74,11 @@ _TORSO = {"spine1", "spine2", "spine3", "neck", "left_hip", "right_hip"}
 BONE_RADII = tuple(0.11 if n in _TORSO else 0.08 if n == "head" else 0.06 for n in BODY_JOINT_NAMES)
 
 
+#: Agents per canonical-occupancy chunk: each holds ``(25 m + 1)^3`` int64 lookups (132k at 4 cm,
+#: 1 MB) per agent; on a GPU larger chunks mean fewer kernel launches per step.
+OCCUPANCY_CHUNK = {"cpu": 32, "cuda": 512}
+
+
 class RolloutError(MobError, ValueError):
     """A rollout call that cannot be done (unknown ids, bad goal or start, start inside solid...)."""
 
@@ -109,14 +115,19 @@ def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints:
 
 
 def _concat(volumes: list[SceneVolumes]) -> SceneVolumes:
-    """One SceneVolumes holding the single volumes of ``volumes`` in order (packed forms concatenated)."""
+    """One SceneVolumes holding the single volumes of ``volumes`` in order: their packed forms
+    concatenated when all have one, else their padded dense forms (dynamic scenes build only those)."""
     if len(volumes) == 1:
         return volumes[0]
-    sizes = [int(v.bits.numel()) for v in volumes]
-    offsets = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64,
-                           device=volumes[0].device)
-    return SceneVolumes(torch.cat([v.bits for v in volumes]), offsets, torch.cat([v.shapes for v in volumes]),
-                        torch.cat([v.origins for v in volumes]), torch.cat([v.units for v in volumes]))
+    device = volumes[0].device
+    fields = [torch.cat([getattr(v, f) for v in volumes]) for f in ("shapes", "origins", "units")]
+    if all(v.bits is not None for v in volumes):
+        sizes = [int(v.bits.numel()) for v in volumes]
+        offsets = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64, device=device)
+        return SceneVolumes(torch.cat([v.bits for v in volumes]), offsets, *fields)
+    sizes = [int(v.solid.numel()) for v in volumes]
+    starts = torch.tensor(np.concatenate([[0], np.cumsum(sizes)[:-1]]), dtype=torch.int64, device=device)
+    return SceneVolumes._padded(torch.cat([v.solid for v in volumes]), starts, *fields)
 
 
 class _Timer:
@@ -162,7 +173,10 @@ class RolloutEngine:
         self.noise_scale = float(noise_scale)
         self.field_regulation = bool(field_regulation)
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
-        self._timer = _Timer(controller, self.device)
+        self.last_occupancy: torch.Tensor | None = None  # [n, 15625] of the last step's stepped agents
+        self._timer = getattr(controller, "_rollout_timer", None)
+        if self._timer is None:  # one pair of hooks per controller, however many engines share it
+            self._timer = controller._rollout_timer = _Timer(controller, self.device)
         self._next_id = 0
         self._slot_of = np.zeros(0, dtype=np.int64)  # per id ever given: its slot, -1 once removed
         self._scenes: dict[int, Scene] = {}  # key -> scene (key = id(scene), kept alive here)
@@ -185,6 +199,7 @@ class RolloutEngine:
             "t": torch.zeros(capacity, dtype=torch.float64, device=d),
             "time_limit": torch.full((capacity,), float("inf"), dtype=torch.float64, device=d),
             "joints": torch.zeros(capacity, 22, 3, dtype=f, device=d),
+            "foot_rest": torch.zeros(capacity, 4, dtype=f, device=d),
             "poses": torch.zeros(capacity, 22, 3, dtype=f, device=d),
             "goal_world": torch.zeros(capacity, 5, 3, dtype=f, device=d),
             "goal_mask": torch.zeros(capacity, 5, dtype=torch.bool, device=d),
@@ -220,6 +235,13 @@ class RolloutEngine:
     def __len__(self) -> int:
         return int(self._slots["active"].sum())
 
+    @property
+    def frames(self) -> torch.Tensor:
+        """Canonical frames ``[N, 4]`` (origin x, y m, heading rad, root z m) of the live agents now,
+        where the next step samples their occupancy."""
+        s = self._slots
+        return s["frame"][s["active"]].clone()
+
     def _rows(self, ids) -> torch.Tensor:
         """Slots of agent ``ids`` (RolloutError naming unknown ones)."""
         ids = np.asarray(ids.cpu() if isinstance(ids, torch.Tensor) else ids, dtype=np.int64).reshape(-1)
@@ -246,9 +268,12 @@ class RolloutEngine:
 
     # --- agents --------------------------------------------------------------------------------
 
-    def add_agents(self, start: AgentStart, scene: Scene, time_limit: float | None = None) -> torch.Tensor:
-        """Add ``len(start)`` agents in ``scene``; returns their ids ``[n]``. Each starts at time 0,
-        without a goal (it holds its place); ``time_limit`` (s): it is done after that long.
+    def add_agents(self, start: AgentStart, scene: Scene, time_limit: float | None = None,
+                   start_time: float = 0.0) -> torch.Tensor:
+        """Add ``len(start)`` agents in ``scene``; returns their ids ``[n]``. Each starts at scene time
+        ``start_time`` (s; agents joining a shared dynamic scene late pass its current time, so they
+        see the door where the others see it), without a goal (it holds its place);
+        ``time_limit`` (s): it is done that long after its start.
 
         Raises :class:`RolloutError` before adding any agent if a start's pelvis, spine or head
         lies in solid scene (or outside the scene's volume)."""
@@ -256,9 +281,11 @@ class RolloutEngine:
             raise RolloutError(f"add_agents needs an AgentStart, got {type(start).__name__}")
         if time_limit is not None and not (np.isfinite(time_limit) and time_limit > 0):
             raise RolloutError(f"time_limit must be a positive number of seconds, got {time_limit}")
+        if not (np.isfinite(start_time) and start_time >= 0):
+            raise RolloutError(f"start_time must be a non-negative number of seconds, got {start_time}")
         key = self._register(scene)
         n = len(start)
-        volumes = scene.occupancy_at(0.0, device=self.device)
+        volumes = scene.occupancy_at(float(start_time), device=self.device)
         core = start.joints[:, CORE_JOINTS].to(self.device)
         inside = volumes.solid_at(torch.zeros(n, dtype=torch.int64, device=self.device), core)  # [n, 6]
         if bool(inside.any()):
@@ -267,7 +294,7 @@ class RolloutEngine:
             raise RolloutError(f"start {bad[:5]} lies inside solid scene {scene.name or '(unnamed)'!r} (or outside "
                                f"its volume): {', '.join(names)} of start {bad[0]} at "
                                f"{np.round(start.joints[bad[0], 0].numpy(), 3).tolist()} m")
-        features = start.features()
+        features = start.features(self.policy.soft_contacts)
         free = (~self._slots["active"]).nonzero().flatten()
         if free.numel() < n:
             capacity = self._slots["active"].shape[0]
@@ -286,9 +313,10 @@ class RolloutEngine:
         s["x"][rows] = features["x"].to(self.device, f)
         s["h"][rows] = features["h"].to(self.device, f)
         s["frame"][rows] = features["frame"].to(self.device, f)
-        s["t"][rows] = 0.0
-        s["time_limit"][rows] = float("inf") if time_limit is None else float(time_limit)
+        s["t"][rows] = float(start_time)
+        s["time_limit"][rows] = float("inf") if time_limit is None else float(start_time) + float(time_limit)
         s["joints"][rows] = start.joints.to(self.device, f)
+        s["foot_rest"][rows] = start.foot_rest.to(self.device, f)
         s["poses"][rows] = start.poses.to(self.device, f)
         s["reached"][rows] = False
         s["done"][rows] = False
@@ -316,14 +344,12 @@ class RolloutEngine:
     # --- goals ---------------------------------------------------------------------------------
 
     def _scene_bounds(self, rows: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper corners ``[n, 3]`` (m) of the scene volumes of ``rows`` (at their time)."""
-        lo, hi = [], []
-        for row, key in zip(rows.tolist(), self._scene_of[rows.cpu().numpy()].tolist()):
-            v = self._scenes[key].occupancy_at(float(self._slots["t"][row]), device=self.device)
-            origin = v.origins[0].cpu().numpy()
-            lo.append(origin)
-            hi.append(origin + v.shapes[0].cpu().numpy() * float(v.units[0]))
-        return np.array(lo), np.array(hi)
+        """Lower and upper corners ``[n, 3]`` (m) of the scene volumes of ``rows`` (at their times)."""
+        volumes, index = self._volumes(rows)
+        lo = volumes.origins.cpu().numpy()
+        hi = lo + volumes.shapes.cpu().numpy() * volumes.units.cpu().numpy()[:, None]
+        index = index.cpu().numpy()
+        return lo[index], hi[index]
 
     def set_goal(self, ids, targets, mask=None, radius: float = GOAL_RADIUS) -> None:
         """Give agents ``ids [n]`` the goal ``targets [n, 5, 3]`` (or ``[5, 3]`` for all), world m in
@@ -436,35 +462,37 @@ class RolloutEngine:
         """The scene volumes of ``rows`` at their times and each row's volume index (one volume per
         static scene and per (dynamic scene, time)); static combinations are kept between steps."""
         keys = self._scene_of[rows.cpu().numpy()]
+        scene_keys, scene_index = np.unique(keys, return_inverse=True)
+        dynamic = np.array([self._scenes[int(k)].dynamic for k in scene_keys])
+        if not dynamic.any():
+            combo = tuple(int(k) for k in scene_keys)
+            volumes = self._combined.get(combo)
+            if volumes is None:
+                volumes = self._combined[combo] = _concat([self._scenes[k].occupancy_at(0.0, device=self.device)
+                                                           for k in combo])
+            return volumes, torch.as_tensor(scene_index.reshape(-1), device=self.device)
+        # dynamic scenes: one volume per (scene, time) pair; static ones keep time 0
         times = self._slots["t"][rows].cpu().numpy()
-        groups: dict[tuple, list[int]] = {}
-        for i, (key, t) in enumerate(zip(keys.tolist(), times.tolist())):
-            groups.setdefault((key, t if self._scenes[key].dynamic else None), []).append(i)
-        order = sorted(groups, key=lambda g: (g[0], -1.0 if g[1] is None else g[1]))
-        index = np.empty(len(keys), dtype=np.int64)
-        for v, g in enumerate(order):
-            index[groups[g]] = v
-        static = all(t is None for _, t in order)
-        combo = tuple(k for k, _ in order)
-        volumes = self._combined.get(combo) if static else None
-        if volumes is None:
-            parts = [self._scenes[k].occupancy_at(0.0 if t is None else t, device=self.device) for k, t in order]
-            volumes = _concat(parts)
-            if static:
-                self._combined[combo] = volumes
-        return volumes, torch.as_tensor(index, device=self.device)
+        times = np.where(dynamic[scene_index.reshape(-1)], np.round(times, 9), 0.0)
+        pairs, index = np.unique(np.stack([scene_index.reshape(-1).astype(np.float64), times], axis=1), axis=0,
+                                 return_inverse=True)
+        parts = [self._scenes[int(scene_keys[int(k)])].occupancy_at(float(t), device=self.device) for k, t in pairs]
+        return _concat(parts), torch.as_tensor(index.reshape(-1), device=self.device)
 
     def _occupancy(self, volumes: SceneVolumes, volume_index: torch.Tensor, frame: torch.Tensor) -> torch.Tensor:
         """Canonical occupancy ``[n, 15625]`` of agents in frames ``frame [n, 4]`` (one call per scene unit)."""
         units = volumes.units[volume_index]
         distinct = torch.unique(units)
+        chunk = OCCUPANCY_CHUNK.get(self.device.type, 32)
+        rule = self.controller.config.occupancy_rule  # the rule the policy was trained with
         if distinct.numel() == 1:
-            return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame))
+            return canonical_occupancy(volumes, volume_index, frame_root(frame), frame_heading(frame), chunk=chunk,
+                                       rule=rule)
         out = torch.zeros(frame.shape[0], 25**3, dtype=torch.bool, device=self.device)
         for unit in distinct:
             rows = (units == unit).nonzero().flatten()
             out[rows] = canonical_occupancy(volumes, volume_index[rows], frame_root(frame[rows]),
-                                            frame_heading(frame[rows]))
+                                            frame_heading(frame[rows]), chunk=chunk, rule=rule)
         return out
 
     def _predict(self, x, h, frame, goal_world, goal_mask, occupancy, volumes, volume_index) -> torch.Tensor:
@@ -496,6 +524,7 @@ class RolloutEngine:
             volumes, volume_index = self._volumes(run)
             t0 = self._sync()
             occupancy = self._occupancy(volumes, volume_index, frame)
+            self.last_occupancy = occupancy  # what the network saw this step, rows in slot order
             t1 = self._sync()
             self._timer.total = 0.0
             y = self._predict(x, h, frame, s["goal_world"][run], s["goal_mask"][run], occupancy, volumes,
@@ -504,7 +533,7 @@ class RolloutEngine:
             timing["occupancy"] = t1 - t0
             timing["network"] = self._timer.total
             timing["field"] = max(t2 - t1 - self._timer.total, 0.0)
-            nxt = advance(x, y, frame)
+            nxt = advance(x, y, frame, foot_rest=s["foot_rest"][run], soft_contacts=self.policy.soft_contacts)
             s["x"][run], s["h"][run], s["frame"][run] = nxt["x"], nxt["h"], nxt["frame"]
             joints = state_world_joints(nxt["x"], nxt["frame"])
             s["joints"][run] = joints

@@ -43,6 +43,9 @@ class StartError(MobError, ValueError):
     """A start state cannot be made (bad shapes, NaN, unknown sequence or frame, unreadable file)."""
 
 
+_FIELDS = ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest")
+
+
 @dataclass
 class AgentStart:
     """A batch of ``N`` start states (float64 CPU tensors).
@@ -61,17 +64,15 @@ class AgentStart:
     foot_rest: torch.Tensor
 
     def __post_init__(self) -> None:
-        for name in ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest"):
-            value = torch.as_tensor(np.asarray(getattr(self, name)) if not isinstance(getattr(self, name), torch.Tensor)
-                                    else getattr(self, name), dtype=torch.float64).cpu()
-            setattr(self, name, value)
+        for name in _FIELDS:
+            value = getattr(self, name)
+            setattr(self, name, torch.as_tensor(value if isinstance(value, torch.Tensor) else np.asarray(value),
+                                                dtype=torch.float64).cpu())
         n = self.joints.shape[0] if self.joints.dim() == 3 else -1
-        for name in ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses"):
-            if tuple(getattr(self, name).shape) != (n, NUM_BODY_JOINTS, 3):
-                raise StartError(f"start {name} must be [N, {NUM_BODY_JOINTS}, 3], got {list(getattr(self, name).shape)}")
-        if tuple(self.foot_rest.shape) != (n, 4):
-            raise StartError(f"start foot_rest must be [N, 4], got {list(self.foot_rest.shape)}")
-        for name in ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest"):
+        for name in _FIELDS:
+            want = (n, 4) if name == "foot_rest" else (n, NUM_BODY_JOINTS, 3)
+            if tuple(getattr(self, name).shape) != want:
+                raise StartError(f"start {name} must be {list(want)}, got {list(getattr(self, name).shape)}")
             if not torch.isfinite(getattr(self, name)).all():
                 raise StartError(f"start {name} holds NaN or infinite values")
 
@@ -103,19 +104,16 @@ class AgentStart:
         return AgentStart(points(self.joints), roots(self.poses), points(self.prev_joints), roots(self.prev_poses),
                           points(self.earlier_joints), roots(self.earlier_poses), self.foot_rest)
 
-    def features(self) -> dict[str, torch.Tensor]:
+    def features(self, soft_contacts: bool = False) -> dict[str, torch.Tensor]:
         """``x [N, 269]``, ``h [N, 37]``, ``frame [N, 4]`` (float64) of the start step, from
         :func:`run_features` over the run ``earlier, prev, start, start, start`` (the two
-        repeated steps only feed the targets, which are not used)."""
+        repeated steps only feed the targets, which are not used); contacts by the soft rule if asked."""
         joints = torch.stack([self.earlier_joints, self.prev_joints, self.joints, self.joints, self.joints], dim=1)
         poses = torch.zeros(len(self), 5, NUM_POSE_JOINTS, 3, dtype=torch.float64)
         poses[:, :, :NUM_BODY_JOINTS] = torch.stack([self.earlier_poses, self.prev_poses, self.poses, self.poses,
                                                      self.poses], dim=1)
-        f = run_features(joints, poses, self.foot_rest[:, None, :])
+        f = run_features(joints, poses, self.foot_rest[:, None, :], soft_contacts)
         return {"x": f["x"][:, 0], "h": f["h"][:, 0], "frame": f["frame"][:, 0]}
-
-
-_FIELDS = ("joints", "poses", "prev_joints", "prev_poses", "earlier_joints", "earlier_poses", "foot_rest")
 
 
 def _aa_matrix(aa: np.ndarray) -> np.ndarray:

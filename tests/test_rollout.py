@@ -171,11 +171,12 @@ def test_waypoints_advance_within_the_radius_and_the_last_one_holds(policy):
 def test_time_limit_stops_an_agent(policy):
     engine = RolloutEngine(policy)
     ids = engine.add_agents(standing_start(np.zeros((2, 3)), 0.0), room(), time_limit=0.2)
-    later = engine.add_agents(standing_start([1.0, 1.0, 0.0], 0.0), room())
+    later = engine.add_agents(standing_start([1.0, 1.0, 0.0], 0.0), room(), time_limit=0.3, start_time=1.0)
     trajectory = engine.run(0.5, progress=False)
-    assert trajectory.done[:2, 2].all() and not trajectory.done[:2, 1].any() and not trajectory.done[2].any()
+    assert trajectory.done[:2, 2].all() and not trajectory.done[:2, 1].any()
+    assert trajectory.done[2, 3] and not trajectory.done[2, 2]  # 0.3 s after its own start at scene time 1 s
     np.testing.assert_array_equal(trajectory.joints[:2, 2], trajectory.joints[:2, -1])  # done agents stand still
-    assert np.abs(trajectory.t[:, -1] - np.array([0.2, 0.2, 0.5])).max() < 1e-9
+    assert np.abs(trajectory.t[:, -1] - np.array([0.2, 0.2, 1.3])).max() < 1e-9
     assert ids.tolist() == [0, 1] and later.tolist() == [2]
 
 
@@ -254,3 +255,38 @@ def test_sit_goal_from_a_samp_object_puts_the_root_on_its_seat(policy, shared):
     assert feet[0] > now.goal_world[0, 0, 0] + 0.3  # facing -y of the chair turned to +x
     assert now.goal_mask[0].tolist() == [True, False, False, True, True]
 
+
+
+def test_torch_matrix_to_axis_angle_matches_numpy_at_every_angle():
+    from mob_builder.canonical.geometry import matrix_to_axis_angle
+    from mob_builder.rotations import axis_angle_to_matrix
+    from mob_builder.rotations import matrix_to_axis_angle as numpy_version
+
+    rng = np.random.default_rng(0)
+    aa = rng.normal(size=(500, 3))
+    aa[:3] = 0.0
+    aa[3:6] = np.eye(3) * np.pi  # half turns about each axis
+    aa[6] = [1e-9, 0.0, 0.0]
+    matrices = axis_angle_to_matrix(aa)
+    got = matrix_to_axis_angle(torch.as_tensor(matrices)).numpy()
+    np.testing.assert_allclose(axis_angle_to_matrix(got), matrices, atol=1e-12)
+    np.testing.assert_allclose(got[6:], numpy_version(matrices)[6:], atol=1e-9)
+
+
+def test_the_policys_occupancy_rule_reaches_inference(demo_store, tmp_path):
+    from mob_builder.canonical.features import frame_heading, frame_root
+    from mob_builder.canonical.occupancy import canonical_occupancy
+
+    scene = room([PILLAR])
+    seen = {}
+    for rule in ("intersect", "centre"):
+        policy = load_policy(save_policy(tmp_path / f"{rule}.pt", load_stats([str(demo_store)]), occupancy_rule=rule))
+        engine = RolloutEngine(policy, noise_scale=0.0)
+        engine.add_agents(standing_start([0.4, 0.5, 0.0], 0.0), scene)
+        frame = engine.frames
+        engine.step()
+        expected = canonical_occupancy(scene.occupancy_at(0.0), torch.zeros(1, dtype=torch.int64), frame_root(frame),
+                                       frame_heading(frame), rule=rule)
+        assert torch.equal(engine.last_occupancy, expected)
+        seen[rule] = expected
+    assert not torch.equal(seen["intersect"], seen["centre"])  # the rules differ at the pillar's edge

@@ -120,6 +120,7 @@ class Session:
         self.agents: list[int] = []
         self.engine = None  # step mode only
         self.steps = 0
+        self.first_step: int | None = None  # realtime: the server step count when its first agents came
         self.closing: str | None = None
         self.sending_since: float | None = None  # monotonic time the current send began
         self.lock = asyncio.Lock()  # one engine-changing request of this session at a time
@@ -335,10 +336,17 @@ class SessionManager:
         positions = np.asarray([a.position for a in message.agents], dtype=np.float64)
         headings = np.asarray([a.heading for a in message.agents], dtype=np.float64)
         scene = session.scene
+        # a dynamic scene's clock is the session's: agents joining later start at its current time
+        if session.mode == "realtime":
+            if session.first_step is None:
+                session.first_step = self.ticker.metrics.steps
+            start_time = (self.ticker.metrics.steps - session.first_step) / self.ticker.hz
+        else:
+            start_time = session.steps / self.ticker.hz
 
         def add():
             start = self.ticker.backend.standing_start(positions, headings)
-            return self._engine_of(session).add_agents(start, scene)
+            return self._engine_of(session).add_agents(start, scene, start_time=start_time)
 
         ids = [int(i) for i in torch.as_tensor(await self.ticker.call(add)).tolist()]
         session.agents += ids
