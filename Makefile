@@ -7,7 +7,7 @@ DEMO_DIR ?= demo_corpus
 DEMO_N ?= 24
 WORKERS ?= 2
 
-.PHONY: install system-deps mob test bench clean zoo-demo
+.PHONY: install install-browser system-deps mob test bench clean zoo-demo
 
 $(BIN)/.installed: pyproject.toml constraints-cpu.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -16,6 +16,10 @@ $(BIN)/.installed: pyproject.toml constraints-cpu.txt
 	touch $@
 
 install: $(BIN)/.installed
+
+# Debian's Chromium for the viewer's browser test (tests/test_serve_browser.py); needs root.
+install-browser:
+	command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium >/dev/null)
 
 # Debian libraries for headless rendering (hoi-generate --video): Mesa's EGL and its software
 # rasterizer, so pyrender draws without a display or a GPU. Needs root (CI runs it in .ci/run).
@@ -62,6 +66,7 @@ bench: install
 	$(BIN)/python bench/loader.py
 	$(BIN)/python bench/train_step.py
 	$(BIN)/python bench/chair_iou.py
+	$(BIN)/python bench/serve.py
 	$(BIN)/python bench/rollout.py
 	$(BIN)/python bench/eval.py
 
