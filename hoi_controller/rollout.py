@@ -27,6 +27,7 @@ ids are never reused. Deterministic for a seed and the same sequence of calls.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -54,7 +55,7 @@ from mob_builder.canonical.features import (
     world_from_canonical,
 )
 from mob_builder.canonical.geometry import matrix_to_axis_angle, rot6d_to_matrix
-from mob_builder.canonical.occupancy import canonical_occupancy
+from mob_builder.canonical.occupancy import CELL_SIZE, canonical_occupancy
 from mob_builder.canonical.volumes import SceneVolumes, padded_index
 from mob_builder.conventions import BODY_JOINT_NAMES, BODY_PARENTS, CONTROLLER_FPS, GOAL_JOINTS
 from mob_builder.errors import MobError
@@ -77,6 +78,12 @@ BONE_RADII = tuple(0.11 if n in _TORSO else 0.08 if n == "head" else 0.06 for n 
 #: Agents per canonical-occupancy chunk: each holds ``(25 m + 1)^3`` int64 lookups (132k at 4 cm,
 #: 1 MB) per agent; on a GPU larger chunks mean fewer kernel launches per step.
 OCCUPANCY_CHUNK = {"cpu": 32, "cuda": 512}
+
+
+#: Most test points per canonical cell edge, ``ceil(CELL_SIZE / unit)``, the engine accepts: the
+#: "intersect" rule tests ``(25 m + 1)^3`` points per agent per step, so a finer scene (under
+#: 0.02 m voxels) would stall every agent sharing the engine.
+MAX_LATTICE_FACTOR = 4
 
 
 class RolloutError(MobError, ValueError):
@@ -255,6 +262,11 @@ class RolloutEngine:
     def _register(self, scene: Scene) -> int:
         if not isinstance(scene, Scene):
             raise RolloutError(f"a scene must be a mob_builder.scene.Scene, got {type(scene).__name__}")
+        unit = float(scene.unit)
+        if not (unit > 0 and math.ceil(CELL_SIZE / unit - 1e-9) <= MAX_LATTICE_FACTOR):
+            raise RolloutError(f"scene {scene.name or '(unnamed)'!r} has {unit:g} m voxels: finer than "
+                               f"{CELL_SIZE / MAX_LATTICE_FACTOR:g} m costs the canonical occupancy more than "
+                               f"{MAX_LATTICE_FACTOR} test points per cell edge; voxelize it coarser")
         key = id(scene)
         self._scenes[key] = scene
         return key

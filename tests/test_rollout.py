@@ -290,3 +290,16 @@ def test_the_policys_occupancy_rule_reaches_inference(demo_store, tmp_path):
         assert torch.equal(engine.last_occupancy, expected)
         seen[rule] = expected
     assert not torch.equal(seen["intersect"], seen["centre"])  # the rules differ at the pillar's edge
+
+
+def test_a_scene_finer_than_the_lattice_allows_is_refused_by_name_and_unit(policy):
+    engine = RolloutEngine(policy)
+    fine = StaticScene(np.zeros((8, 8, 8), bool), VoxelGrid((0.0, 0.0, 0.0), 0.015, (8, 8, 8)), "fine-scan")
+    with pytest.raises(RolloutError, match=r"'fine-scan' has 0\.015 m voxels"):
+        engine.add_agents(standing_start([0.0, 0.0, 0.0], 0.0), fine)
+    assert len(engine) == 0
+    ids = engine.add_agents(standing_start([0.0, 0.0, 0.0], 0.0), room())
+    with pytest.raises(RolloutError, match="fine-scan"):
+        engine.set_scene(ids, fine)
+    at_the_limit = StaticScene(np.zeros((4, 4, 4), bool), VoxelGrid((0.0, 0.0, 0.0), 0.02, (4, 4, 4)), "ok")
+    engine.set_scene(ids, at_the_limit)  # 0.02 m: 4 test points per cell edge, accepted

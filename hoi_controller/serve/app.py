@@ -4,7 +4,7 @@ Routes:
 
 * ``/ws``: the protocol (:mod:`hoi_controller.serve.protocol`), one session per connection;
 * ``/``: the three.js viewer (``static/``, no network needed: three.js is vendored);
-* ``/healthz``: ``{"ok": true, ...}`` while the tick loop runs;
+* ``/healthz``: ``{"ok": true, ...}`` while the tick loop runs (503 and ``"ok": false`` once it ended);
 * ``/metrics``: sessions, agents, ticks, missed ticks, step latency p50/p99 (ms) and dropped
   clients, as Prometheus text, or JSON with ``?format=json``;
 * ``/playback.json`` (``hoi-view`` only): the motion file and scene the viewer plays back.
@@ -85,7 +85,7 @@ def metrics_snapshot(manager: SessionManager | None) -> dict:
             "realtime_agents": manager.ticker.realtime_agents, "ticks": m.ticks, "missed_ticks": m.missed_ticks,
             "missed_ticks_engine": m.missed_ticks_engine,
             "steps": m.steps, "dropped_clients": m.dropped_clients, "sessions_opened": m.sessions_opened,
-            "errors_sent": m.errors_sent, "step_latency": m.latency_percentiles()}
+            "errors_sent": m.errors_sent, "tick_errors": m.tick_errors, "step_latency": m.latency_percentiles()}
 
 
 def _prometheus(snapshot: dict) -> str:
@@ -105,6 +105,7 @@ def create_app(manager: SessionManager | None, token: str | None = None, playbac
     @contextlib.asynccontextmanager
     async def lifespan(app):
         task = asyncio.create_task(manager.ticker.run()) if manager is not None else None
+        app.state.tick_task = task
         try:
             yield
         finally:
@@ -125,7 +126,11 @@ def create_app(manager: SessionManager | None, token: str | None = None, playbac
     async def healthz():
         if manager is None:
             return {"ok": True, "mode": "view"}
-        return {"ok": True, "mode": "serve", "sessions": len(manager.sessions), "ticks": manager.ticker.metrics.ticks}
+        task = getattr(app.state, "tick_task", None)
+        ticking = task is not None and not task.done()  # a dead tick loop serves no one
+        body = {"ok": ticking, "mode": "serve", "sessions": len(manager.sessions),
+                "ticks": manager.ticker.metrics.ticks, "tick_errors": manager.ticker.metrics.tick_errors}
+        return body if ticking else JSONResponse(dict(body, error="the tick loop has ended"), status_code=503)
 
     @app.get("/metrics")
     async def metrics(request: Request, format: str = "prometheus"):

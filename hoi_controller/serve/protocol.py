@@ -29,6 +29,11 @@ PROTOCOL_VERSION = 1
 #: Longest string a client may send in a name-like field (preset, sequence id, request id).
 MAX_NAME = 200
 
+#: Finest voxel edge (m) an uploaded mesh may ask for: the controller's canonical occupancy tests
+#: ``(25 * ceil(0.08 / unit) + 1)^3`` points per agent per step, so finer scenes would stall the
+#: engine every session shares (the engine refuses them too).
+MIN_MESH_UNIT = 0.02
+
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Coord = Annotated[Finite, Field(ge=-1e4, le=1e4)]
 Point = Annotated[list[Coord], Field(min_length=3, max_length=3)]
@@ -62,7 +67,7 @@ class MeshUpload(BaseModel):
 
     format: Literal["obj", "ply", "stl", "off", "glb"]
     data: str = Field(min_length=1)
-    unit: Annotated[Finite, Field(gt=0.0, le=1.0)] = 0.04  # voxel edge (m) of the scene made from it
+    unit: Annotated[Finite, Field(ge=MIN_MESH_UNIT, le=1.0)] = 0.04  # voxel edge (m) of the scene made from it
 
 
 class SetScene(_Message):

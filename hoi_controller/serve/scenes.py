@@ -117,7 +117,7 @@ class SceneCatalog:
             if loader is None or name not in self.presets():
                 raise ProtocolError("preset", f"unknown preset {name!r}; this server has {', '.join(self.presets())}")
             try:
-                scene = loader(name)
+                scene = loader(name, max_voxels=self.max_scene_voxels)  # refused before allocating
             except MobError as exc:
                 raise ProtocolError("preset", str(exc)) from None
         self._check_size(scene, "preset")
@@ -154,7 +154,8 @@ class SceneCatalog:
             path = Path(folder) / f"upload.{mesh.format}"
             path.write_bytes(raw)
             try:
-                scene = loader(str(path), unit=mesh.unit)
+                # the loader refuses a grid over the server's limit before allocating it
+                scene = loader(str(path), unit=mesh.unit, max_voxels=self.max_scene_voxels)
             except MobError as exc:
                 raise ProtocolError("mesh", str(exc).replace(str(path), "uploaded mesh")) from None
             except Exception as exc:  # a parser's own error on a hostile file: named, never raised on

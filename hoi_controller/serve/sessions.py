@@ -184,8 +184,11 @@ class SessionManager:
         self.ticker, self.catalog, self.limits = ticker, catalog, limits
         self.sessions: dict[str, Session] = {}
         self.owner: dict[int, Session] = {}  # realtime engine agent id -> session
+        # id(scene) -> its viewer copy, only of scenes a live session has or the catalog caches
         self._views: dict[int, dict] = {}
+        self._reserved = 0  # agents being added (awaiting the engine), counted against max_agents
         ticker.on_step = self.on_step
+        ticker.on_error = self.on_tick_error
 
     # --- bookkeeping -------------------------------------------------------------------------
 
@@ -216,6 +219,21 @@ class SessionManager:
                     self.ticker.realtime_agents -= len(ids)
                     await self.ticker.call(self.ticker.engine.remove_agents, torch.tensor(ids))
             session.engine = None
+            session.scene = None
+        self._prune_views()
+
+    def _prune_views(self) -> None:
+        """Forget the viewer copies (and so the scenes) no live session holds and the catalog does not cache."""
+        keep = {id(s.scene) for s in self.sessions.values() if s.scene is not None}
+        keep |= {id(scene) for scene in self.catalog._cache.values()}
+        for key in [k for k in self._views if k not in keep]:
+            del self._views[key]
+
+    def on_tick_error(self, message: str) -> None:
+        """The realtime step keeps failing: tell every realtime session that has agents."""
+        for session in list(self.sessions.values()):
+            if session.mode == "realtime" and session.agents and not session.closing:
+                session.error("", message, "tick")
 
     def on_step(self, arrays: StepArrays, tick: int) -> None:
         """Fan one realtime step out: each session gets the rows of its own agents."""
@@ -302,8 +320,6 @@ class SessionManager:
         view = self._views.get(key)
         if view is None or view.get("_scene") is not scene:
             view = dict(scene_view(scene), _scene=scene)
-            if len(self._views) > 64:
-                self._views.clear()
             self._views[key] = view
         return view
 
@@ -314,6 +330,7 @@ class SessionManager:
             ids = torch.tensor(session.agents)
             await self.ticker.call(lambda: self._engine_of(session).set_scene(ids, scene))
         session.scene = scene
+        self._prune_views()
         session.offer(_dump({"type": "scene_ready", "id": message.id,
                              **{k: v for k, v in view.items() if not k.startswith("_")}}))
 
@@ -330,8 +347,9 @@ class SessionManager:
         if len(session.agents) + n > self.limits.max_agents_per_session:
             raise ProtocolError("agents", f"{len(session.agents)} + {n} agents is over the "
                                 f"{self.limits.max_agents_per_session} a session may have")
-        if self.agent_count + n > self.limits.max_agents:
-            raise ProtocolError("agents", f"the server holds {self.agent_count} agents; {n} more is over its "
+        held = self.agent_count + self._reserved
+        if held + n > self.limits.max_agents:
+            raise ProtocolError("agents", f"the server holds {held} agents; {n} more is over its "
                                 f"limit of {self.limits.max_agents}")
         positions = np.asarray([a.position for a in message.agents], dtype=np.float64)
         headings = np.asarray([a.heading for a in message.agents], dtype=np.float64)
@@ -348,8 +366,13 @@ class SessionManager:
             start = self.ticker.backend.standing_start(positions, headings)
             return self._engine_of(session).add_agents(start, scene, start_time=start_time)
 
-        ids = [int(i) for i in torch.as_tensor(await self.ticker.call(add)).tolist()]
-        session.agents += ids
+        # reserved while the engine adds them: other sessions' adds meanwhile count these too
+        self._reserved += n
+        try:
+            ids = [int(i) for i in torch.as_tensor(await self.ticker.call(add)).tolist()]
+            session.agents += ids
+        finally:
+            self._reserved -= n
         if session.mode == "realtime":
             for i in ids:
                 self.owner[i] = session

@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -25,6 +26,10 @@ import numpy as np
 
 #: The controller's step rate (Hz): one step is 1/10 s of motion.
 TICK_HZ = 10.0
+#: Failed ticks in a row after which realtime sessions are told (``on_error``) the engine is failing.
+TICK_ERRORS_TO_REPORT = 3
+
+log = logging.getLogger("hoi_controller.serve")
 
 
 @dataclass
@@ -86,6 +91,7 @@ class Metrics:
     dropped_clients: int = 0
     sessions_opened: int = 0
     errors_sent: int = 0
+    tick_errors: int = 0  # ticks whose engine step or fan-out raised (the clock went on)
     latencies: collections.deque = field(default_factory=lambda: collections.deque(maxlen=2000))
 
     def latency_percentiles(self) -> dict[str, float | None]:
@@ -101,7 +107,10 @@ class Ticker:
     """Owns the realtime engine and the engine thread; :meth:`run` is the tick loop.
 
     ``on_step(arrays, tick)`` is called on the event loop after every realtime step with the
-    step of all realtime agents; the server fans it out to sessions.
+    step of all realtime agents; the server fans it out to sessions. A tick whose step or
+    ``on_step`` raises is logged and counted (:attr:`Metrics.tick_errors`) and the clock goes on;
+    after :data:`TICK_ERRORS_TO_REPORT` such ticks in a row ``on_error(message)`` is called (the
+    server sends realtime sessions an ``error`` frame), again every as many failures.
     """
 
     def __init__(self, backend: Backend, on_step: Callable[[StepArrays, int], None], hz: float = TICK_HZ) -> None:
@@ -110,6 +119,8 @@ class Ticker:
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="hoi-engine")
         self.metrics = Metrics()
         self.realtime_agents = 0
+        self.on_error: Callable[[str], None] = lambda message: None
+        self.failing = 0  # ticks failed in a row
         self._engine = None
         self._stopped = asyncio.Event()
 
@@ -137,10 +148,14 @@ class Ticker:
             due += self.period
             latency = 0.0
             if self.realtime_agents > 0:
-                arrays, latency = await self.call(self._step)
-                self.metrics.latencies.append(latency)
-                self.metrics.steps += 1
-                self.on_step(arrays, self.metrics.ticks)
+                try:
+                    arrays, latency = await self.call(self._step)
+                    self.metrics.latencies.append(latency)
+                    self.metrics.steps += 1
+                    self.on_step(arrays, self.metrics.ticks)
+                    self.failing = 0
+                except Exception as exc:  # one bad step must not end the clock of every session
+                    self._failed(exc)
             self.metrics.ticks += 1
             now = loop.time()
             if now > due:  # this tick ran into the next one's slot: skip to the next due time ahead
@@ -154,6 +169,17 @@ class Ticker:
                 await asyncio.wait_for(self._stopped.wait(), timeout=max(0.0, due - loop.time()))
             except asyncio.TimeoutError:
                 pass
+
+    def _failed(self, exc: Exception) -> None:
+        self.metrics.tick_errors += 1
+        self.failing += 1
+        log.exception("tick %d: the realtime step failed (%d in a row)", self.metrics.ticks, self.failing)
+        if self.failing % TICK_ERRORS_TO_REPORT == 0:
+            try:
+                self.on_error(f"the server's engine step failed {self.failing} ticks in a row "
+                              f"({type(exc).__name__}: {str(exc)[:200]})")
+            except Exception:
+                log.exception("reporting the failing step")
 
     def stop(self) -> None:
         self._stopped.set()
