@@ -49,6 +49,12 @@ def _non_negative(cfg: object, *names: str) -> None:
             raise ConfigError(f"{_section(cfg)}.{name} must be >= 0, got {getattr(cfg, name)}")
 
 
+def _at_most(cfg: object, **limits: int) -> None:
+    for name, limit in limits.items():
+        if getattr(cfg, name) > limit:
+            raise ConfigError(f"{_section(cfg)}.{name} must be <= {limit}, got {getattr(cfg, name)}")
+
+
 def _probability(cfg: object, *names: str) -> None:
     for name in names:
         if not 0.0 <= getattr(cfg, name) <= 1.0:
@@ -61,6 +67,16 @@ SAMPLING_DRAWS = ("rollout", "step")
 
 def _section(cfg: object) -> str:
     return {cls: name for name, cls in SECTIONS.items()}.get(type(cfg), type(cfg).__name__)
+
+
+#: Upper bounds on the controller's size (generous: the paper model is d 512, ff 2048, 2 + 1
+#: layers, 8 heads): a config from an untrusted file must not be able to ask for an arbitrarily
+#: large network before any of its tensors are checked.
+MAX_MODEL_WIDTH = 4096  # d_model
+MAX_MODEL_FF = 16384  # ff
+MAX_MODEL_LAYERS = 32  # encoder_layers, decoder_layers (each)
+MAX_MODEL_NOISE = 4096  # noise_dim
+MAX_MODEL_HEADS = 64  # heads
 
 
 @dataclass(frozen=True)
@@ -97,6 +113,8 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "d_model", "heads", "encoder_layers", "decoder_layers", "ff", "noise_dim")
+        _at_most(self, d_model=MAX_MODEL_WIDTH, ff=MAX_MODEL_FF, encoder_layers=MAX_MODEL_LAYERS,
+                 decoder_layers=MAX_MODEL_LAYERS, noise_dim=MAX_MODEL_NOISE, heads=MAX_MODEL_HEADS)
         if self.d_model % self.heads:
             raise ConfigError(f"model.d_model ({self.d_model}) must be a multiple of model.heads ({self.heads})")
         if self.occupancy_tokens not in (1, 125):

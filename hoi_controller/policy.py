@@ -123,6 +123,12 @@ def _from_checkpoint(path: Path) -> tuple[Controller, Config, str]:
         config = Config.from_dict(payload["config"])
     except (MobError, TypeError, ValueError, AttributeError) as exc:
         raise PolicyError(f"{path}: its config does not read: {exc}") from None
+    from hoi_controller.zoo.weights import WeightsError, check_state_fits
+
+    try:
+        check_state_fits(payload.get("model"), config.model, str(path))
+    except WeightsError as exc:
+        raise PolicyError(str(exc)) from None
     try:
         controller = Controller(config.model, payload["stats"])
         controller.load_state_dict(payload["model"])

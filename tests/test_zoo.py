@@ -173,3 +173,94 @@ def test_shipped_demo_tiny_verifies_and_loads_by_name(monkeypatch):
     assert item["metrics"]["gt"]["suc"] == 100.0 and item["metrics"]["gt"]["pen"] == 0.0
     assert item["eval"]["split"] == "test" and item["eval"]["clips"] > 0
     assert item["trained"]["stores"][0]["test"] >= 3  # trained on a store that holds a test split out
+
+
+def _weights_with_meta(path, state, config: dict, trained: str = "{}"):
+    """A safetensors file written directly (not through write_weights, which only writes valid configs)."""
+    from safetensors.torch import save_file
+
+    from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
+
+    save_file({k: v.contiguous() for k, v in state.items()}, str(path),
+              metadata={"format": "hoi-controller-weights-1", "config": json.dumps(config),
+                        "feature_layout_version": str(FEATURE_LAYOUT_VERSION), "trained": trained})
+    return path
+
+
+def test_an_oversized_or_misfitting_model_config_is_refused_before_building(weights_file, tmp_path, monkeypatch):
+    from hoi_controller import model as model_module
+    from hoi_controller.policy import PolicyError, load_policy
+
+    weights = read_weights(weights_file)
+    config = weights.config.to_dict()
+    huge = json.loads(json.dumps(config))
+    huge["model"].update(d_model=32768, ff=32768, encoder_layers=64, decoder_layers=64, noise_dim=32768)
+    bomb = _weights_with_meta(tmp_path / "bomb.safetensors", {"w": torch.zeros(1)}, huge)
+    with pytest.raises(WeightsError, match=r"bomb\.safetensors.*d_model must be <= 4096"):
+        read_weights(bomb)
+    # within the bounds but not what the file holds: refused from shapes alone, no network built
+    wide = json.loads(json.dumps(config))
+    wide["model"].update(d_model=1024, ff=4096, noise_dim=1024, encoder_layers=8)
+    misfit = _weights_with_meta(tmp_path / "misfit.safetensors", weights.state, wide)
+    built = []
+    real_init = model_module.Controller.__init__
+
+    def counting_init(self, *args, **kwargs):
+        built.append(torch.empty(0).device.type)  # the default device the network is built on
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(model_module.Controller, "__init__", counting_init)
+    with pytest.raises(PolicyError, match=r"misfit\.safetensors: .*wrong shape.*from the config"):
+        load_policy(misfit)
+    assert "cpu" not in built
+
+
+def test_weights_metadata_must_be_json_objects(weights_file, tmp_path):
+    weights = read_weights(weights_file)
+    odd = _weights_with_meta(tmp_path / "odd.safetensors", weights.state, weights.config.to_dict(), trained="[1]")
+    with pytest.raises(WeightsError, match=r"odd\.safetensors: weights metadata 'trained' must be a JSON object"):
+        read_weights(odd)
+    odd = _weights_with_meta(tmp_path / "odd2.safetensors", weights.state, [1])
+    with pytest.raises(WeightsError, match=r"odd2\.safetensors: weights metadata 'config' must be a JSON object"):
+        read_weights(odd)
+
+
+@pytest.mark.parametrize("field, value", [("name", "../../x"), ("file", "../../etc/passwd"),
+                                          ("file", "weights/../../x"), ("sha256", None), ("bytes", "12")])
+def test_registry_entries_are_validated(private_zoo, field, value):
+    item = {"file": "weights/t.safetensors", "sha256": "ab" * 32, "bytes": 10, "url": None}
+    name = value if field == "name" else "t"
+    if field != "name":
+        if value is None:
+            del item[field]
+        else:
+            item[field] = value
+    private_zoo.write_text(json.dumps({"format": 1, "models": {name: item}}))
+    with pytest.raises(zoo.ZooError, match=rf"registry\.json: entry .*{field if field != 'name' else 'name'}"):
+        zoo.entry(name)
+
+
+def test_an_incomplete_http_read_is_a_zoo_error(private_zoo, weights_file, tmp_path, monkeypatch):
+    import http.client
+    import urllib.request
+
+    item = zoo.register(weights_file, report_for(weights_file, tmp_path / "report"), "t5")
+    (private_zoo.parent / item["file"]).unlink()
+    registry = json.loads(private_zoo.read_text())
+    registry["models"]["t5"]["url"] = "https://example.invalid/t5.safetensors"
+    private_zoo.write_text(json.dumps(registry))
+
+    class Broken:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def read(self, n):
+            raise http.client.IncompleteRead(b"abc", 10)
+
+    monkeypatch.setattr(urllib.request, "urlopen", lambda url, timeout: Broken())
+    with pytest.raises(zoo.ZooError, match="download of t5 failed.*IncompleteRead"):
+        zoo.download("t5", progress=False)
+    assert not list((tmp_path / "cache").iterdir())

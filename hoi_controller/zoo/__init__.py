@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import http.client
 import json
 import os
 import re
@@ -35,6 +36,10 @@ REGISTRY_FORMAT = 1
 #: Download chunk (bytes).
 CHUNK = 1 << 20
 NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
+#: An entry's ``file``: a plain file name inside ``weights/`` beside the registry (no ``..``,
+#: no sub-folders, no absolute path), as :func:`register` writes it.
+FILE_PATTERN = re.compile(r"^weights/[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+SHA256_PATTERN = re.compile(r"^[0-9a-f]{64}$")
 
 
 class ZooError(MobError):
@@ -62,7 +67,30 @@ def read_registry(path: Path | None = None) -> dict:
         raise ZooError(f"{path}: not a readable zoo registry ({exc})") from None
     if not isinstance(data, dict) or data.get("format") != REGISTRY_FORMAT or not isinstance(data.get("models"), dict):
         raise ZooError(f"{path}: not a zoo registry of format {REGISTRY_FORMAT}")
+    for name, item in data["models"].items():
+        _check_entry(path, name, item)
     return data
+
+
+def _check_entry(path: Path, name: str, item: object) -> None:
+    """Refuse (:class:`ZooError` naming the registry, entry and field) an entry whose values
+    would build paths outside the cache or the registry's ``weights/``, or that lacks a field."""
+    where = f"{path}: entry {name!r}"
+    if not NAME_PATTERN.match(name):
+        raise ZooError(f"{where}: the name must be lower-case letters, digits, '.', '_' and '-' (at most 64)")
+    if not isinstance(item, dict):
+        raise ZooError(f"{where}: not a JSON object")
+    if not isinstance(item.get("sha256"), str) or not SHA256_PATTERN.match(item["sha256"]):
+        raise ZooError(f"{where}: field 'sha256' must be 64 lower-case hex digits, got {item.get('sha256')!r}")
+    size = item.get("bytes")
+    if not isinstance(size, int) or isinstance(size, bool) or size <= 0:
+        raise ZooError(f"{where}: field 'bytes' must be a positive integer, got {size!r}")
+    file = item.get("file")
+    if file is not None and not (isinstance(file, str) and FILE_PATTERN.match(file) and ".." not in file):
+        raise ZooError(f"{where}: field 'file' must be a plain file name inside weights/, got {file!r}")
+    url = item.get("url")
+    if url is not None and not isinstance(url, str):
+        raise ZooError(f"{where}: field 'url' must be a string, got {url!r}")
 
 
 def names() -> list[str]:
@@ -169,8 +197,8 @@ def download(name: str, force: bool = False, progress: bool = True) -> Path:
         if got != expected:
             raise ZooError(f"{url}: sha256 {got} does not match the registry's {expected} for {name}; nothing cached")
         os.replace(partial, target)
-    except OSError as exc:
-        raise ZooError(f"{url}: download of {name} failed ({exc}); nothing cached") from None
+    except (OSError, http.client.HTTPException) as exc:  # IncompleteRead is no OSError
+        raise ZooError(f"{url}: download of {name} failed ({type(exc).__name__}: {exc}); nothing cached") from None
     finally:
         partial.unlink(missing_ok=True)
     return target

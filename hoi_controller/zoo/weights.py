@@ -30,6 +30,9 @@ WEIGHTS_FORMAT = "hoi-controller-weights-1"
 #: Largest weights file read (bytes): the paper model is about 60 MB.
 MAX_WEIGHTS_BYTES = 2 * 1024**3
 WEIGHTS_SUFFIX = ".safetensors"
+#: Most parameters (and buffers) a controller may have: the paper model has about 15 M; this
+#: bound (2 GiB of float32) is checked on a ``meta``-device model before any memory is taken.
+MAX_CONTROLLER_PARAMETERS = 2**29
 
 
 class WeightsError(MobError, ValueError):
@@ -88,10 +91,18 @@ def read_weights(path: str | os.PathLike, max_bytes: int = MAX_WEIGHTS_BYTES) ->
     if meta.get("format") != WEIGHTS_FORMAT:
         raise WeightsError(f"{path}: weights format {meta.get('format')!r}; this code reads {WEIGHTS_FORMAT!r}")
     try:
-        config = Config.from_dict(json.loads(meta["config"]))
-        trained = json.loads(meta.get("trained", "{}"))
+        fields = {name: json.loads(meta[name]) for name in ("config",)}
+        fields["trained"] = json.loads(meta.get("trained", "{}"))
+        for name, value in fields.items():
+            if not isinstance(value, dict):
+                raise WeightsError(f"{path}: weights metadata {name!r} must be a JSON object, "
+                                   f"got {type(value).__name__}")
+        config = Config.from_dict(fields["config"])
+        trained = fields["trained"]
         layout = int(meta["feature_layout_version"])
     except (KeyError, ValueError, TypeError, ConfigError) as exc:
+        if isinstance(exc, WeightsError):
+            raise
         raise WeightsError(f"{path}: bad weights metadata ({type(exc).__name__}: {exc})") from None
     check_layout_version(layout, f"{path}: weights", WeightsError, "")
     return Weights(state=state, config=config, meta=trained, path=path)
@@ -102,6 +113,7 @@ def build_controller(state: dict[str, torch.Tensor], config: Config, where: str,
     mode on ``device``; a state of another shape raises :class:`WeightsError` naming ``where``."""
     from hoi_controller.model import Controller
 
+    check_state_fits(state, config.model, where)
     model = Controller(config.model)
     try:
         model.load_state_dict(state, strict=True)
@@ -109,3 +121,30 @@ def build_controller(state: dict[str, torch.Tensor], config: Config, where: str,
         first = (str(exc).strip().splitlines() or [""])[0]
         raise WeightsError(f"{where}: the weights do not fit the model their config describes ({first})") from None
     return model.to(device).eval()
+
+
+def check_state_fits(state: object, model_config, where: str) -> None:
+    """Refuse (:class:`WeightsError` naming ``where``) a ``state`` (name -> tensor) whose names or
+    shapes are not those of a controller of ``model_config``, or a config whose controller has
+    more than :data:`MAX_CONTROLLER_PARAMETERS` values. The model is built on the ``meta``
+    device (shapes only, no memory), so a config asking for a huge network costs nothing."""
+    from hoi_controller.model import Controller
+
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise WeightsError(f"{where}: the weights are not a mapping of names to tensors")
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in Controller(model_config).state_dict().items()}
+    total = sum(torch.Size(shape).numel() for shape in expected.values())
+    if total > MAX_CONTROLLER_PARAMETERS:
+        raise WeightsError(f"{where}: its config describes a controller of {total:,} values, more than "
+                           f"the {MAX_CONTROLLER_PARAMETERS:,} allowed")
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = sorted(k for k in set(expected) & set(state) if tuple(state[k].shape) != expected[k])
+    if missing or unexpected or wrong:
+        parts = [f"{label} {names[:3]}{' ...' if len(names) > 3 else ''}" for label, names in
+                 (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)) if names]
+        if wrong:
+            k = wrong[0]
+            parts.append(f"{k}: {tuple(state[k].shape)} in the file, {expected[k]} from the config")
+        raise WeightsError(f"{where}: the weights do not fit the model their config describes ({'; '.join(parts)})")
