@@ -60,6 +60,23 @@ def test_damaged_scene_files_name_the_file_and_problem(tmp_path, damage, message
     assert "bad.npz" in str(info.value)
 
 
+def test_a_compressed_bits_bomb_is_refused_before_decompressing(tmp_path):
+    members = {"format": np.int64(1), "kind": np.str_("static"), "shape": np.array([4, 4, 4]),
+               "origin": np.zeros(3), "unit": np.float64(0.1), "bits": np.zeros(32 << 20, dtype=np.uint8)}
+    bomb = tmp_path / "bomb.npz"
+    np.savez_compressed(bomb, **members)
+    assert bomb.stat().st_size < 200_000  # 32 MB of zeros inside
+    with pytest.raises(SceneError, match=r"bomb\.npz: damaged scene file \(member bits\.npy unpacks to"):
+        load_scene(bomb)
+
+
+def test_mesh_grid_refuses_non_finite_bounds():
+    from mob_builder.scene.voxels import mesh_grid
+
+    with pytest.raises(SceneError, match=r"door\.yaml: the scene's bounds .* are not finite"):
+        mesh_grid(np.array([0.0, 0.0, np.nan]), np.array([1.0, 1.0, 1.0]), 0.04, "door.yaml")
+
+
 def test_not_a_scene_file(tmp_path):
     bad = tmp_path / "junk.npz"
     bad.write_bytes(b"not a zip")

@@ -100,6 +100,8 @@ def test_saved_dynamic_scene_loads_without_the_sources(tmp_path, doors):
     (lambda s: s["moving"][2]["box"].update(max=[0, 0, 0]), "must exceed min"),
     (lambda s: s.update(static=[{"mesh": "missing.obj"}]), "static\\[0\\]: .*missing.obj: no such mesh file"),
     (lambda s: s.update(bounds=[[0, 0, 0], [4000, 4000, 3]]), "voxels \\(limit"),
+    (lambda s: s["moving"][0]["motion"]["rotate"].update(deg_per_s=1.0e-320), r"deg_per_s: must be 0 \(still\)"),
+    (lambda s: s["moving"][0]["motion"]["rotate"].update(deg_per_s=1e5), r"deg_per_s: must be 0 \(still\)"),
 ])
 def test_bad_yaml_scenes_name_the_file_and_the_problem(tmp_path, change, message):
     spec = doors_spec()
@@ -175,3 +177,31 @@ def test_scene_cli_voxelizes_and_renders(tmp_path):
     assert result.exit_code == 0 and png.stat().st_size > 1000
     result = runner.invoke(app, ["scene", "voxelize", str(tmp_path / "nope.obj"), "--out", str(out)])
     assert result.exit_code == 2 and "nope.obj" in result.output and "Traceback" not in result.output
+
+
+def _members(path):
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+@pytest.mark.parametrize("damage, message", [
+    # 8 MB of zeros compress to a few kB: refused from the zip's sizes, never decompressed
+    (lambda d: d.update(part0_bits=np.zeros(8 << 20, dtype=np.uint8)), r"part0_bits\.npy unpacks to"),
+    (lambda d: d.update(parts=np.int64(10**9)), "moving parts"),
+])
+def test_saved_dynamic_scene_members_are_bounded_before_decompressing(tmp_path, doors, damage, message):
+    members = _members(doors.save(tmp_path / "doors.npz"))
+    damage(members)
+    bad = tmp_path / "bad.npz"
+    np.savez_compressed(bad, **members)
+    with pytest.raises(SceneError, match=message) as info:
+        load_scene(bad)
+    assert "bad.npz" in str(info.value)
+
+
+def test_parts_together_are_bounded_by_the_voxel_limit(tmp_path, doors):
+    path = doors.save(tmp_path / "doors.npz")
+    one = int(np.prod(doors.parts[0].grid.shape))
+    limit = int(np.prod(doors.grid.shape)) + 2 * one  # each part fits, the volume and all three do not
+    with pytest.raises(SceneError, match=r"doors\.npz: the volume and parts 0-2 are .* voxels together"):
+        load_scene(path, max_voxels=limit)

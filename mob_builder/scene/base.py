@@ -105,50 +105,73 @@ class StaticScene(Scene):
         return cls(np.asarray(sequence.scene, dtype=bool), sequence.grid, name=sequence_id)
 
 
-def _field(data, name: str, path: Path):
-    if name not in data.files:
-        raise SceneError(f"{path}: not a saved scene (no {name!r} member)")
-    return data[name]
+#: Largest member of a saved scene besides its volumes and samples (bytes): format, shape,
+#: origin, names, a part's motion JSON.
+MAX_SCENE_FIELD_BYTES = 16 * 1024**2
+#: Room an npy header takes besides its data (bytes; numpy pads headers to 64 or 4096).
+NPY_HEADER_BYTES = 4096
+
+
+def read_scene_members(path: Path, names: tuple[str, ...], max_bytes: int, first: bool = False) -> dict:
+    """The members ``names`` of the saved scene ``path`` (an npz), each of at most ``max_bytes``
+    of data: read through :func:`mob_builder.corpora.readers.read_npz`, which checks every
+    member's uncompressed size and npy header before decompressing it (no zip bomb is unpacked).
+    A missing member or an unreadable file raises :class:`SceneError` naming the file
+    (``first``: the first read of the file, "not a readable scene file")."""
+    from mob_builder.corpora.readers import read_npz
+    from mob_builder.errors import SourceError
+
+    limit = max_bytes + NPY_HEADER_BYTES
+    try:
+        data = read_npz(path, optional=names, max_member_bytes=limit, max_file_bytes=limit * len(names))
+    except SourceError as exc:
+        what = "not a readable scene file" if first else "damaged scene file"
+        raise SceneError(f"{path}: {what} ({exc.reason})") from None
+    for name in names:
+        if name not in data:
+            raise SceneError(f"{path}: not a saved scene (no {name!r} member)")
+    return data
 
 
 def load_scene(path: str | os.PathLike, max_voxels: int = MAX_SCENE_VOXELS) -> Scene:
-    """A scene saved by :meth:`Scene.save` (``.npz``, read without unpickling)."""
+    """A scene saved by :meth:`Scene.save` (``.npz``, read without unpickling; every member's
+    size is checked against what its fields allow before it is decompressed)."""
     path = Path(path)
+    data = read_scene_members(path, ("format", "kind"), MAX_SCENE_FIELD_BYTES, first=True)
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise SceneError(f"{path}: not a readable scene file ({exc})") from None
-    with data:
-        try:
-            version = int(_field(data, "format", path))
-            if version != SCENE_FORMAT:
-                raise SceneError(f"{path}: scene format {version}; this reader knows {SCENE_FORMAT}")
-            kind = str(_field(data, "kind", path))
-            if kind not in ("static", "dynamic"):
-                raise SceneError(f"{path}: scene kind {kind!r} is not one this reader knows")
-            shape = tuple(int(v) for v in np.asarray(_field(data, "shape", path)).reshape(-1))
-            origin = np.asarray(_field(data, "origin", path), dtype=np.float64).reshape(-1)
-            unit = float(_field(data, "unit", path))
-            if len(shape) != 3 or min(shape) < 1 or origin.shape != (3,):
-                raise SceneError(f"{path}: shape {shape} / origin {origin.tolist()} are not a 3-D grid")
-            if not (math.isfinite(unit) and unit > 0) or not np.isfinite(origin).all():
-                raise SceneError(f"{path}: unit {unit} / origin {origin.tolist()} must be finite (unit > 0)")
-            count = shape[0] * shape[1] * shape[2]
-            if count > max_voxels:
-                raise SceneError(f"{path}: a {shape} volume is {count:,} voxels (limit {max_voxels:,})")
-            bits = np.asarray(_field(data, "bits", path))
-            if bits.dtype != np.uint8 or bits.size != (count + 7) // 8:
-                raise SceneError(f"{path}: 'bits' holds {bits.size} {bits.dtype} values; a {shape} volume needs "
-                                 f"{(count + 7) // 8} uint8")
-            name = str(data["name"]) if "name" in data.files else path.stem
-            volume = np.unpackbits(bits, count=count).astype(bool).reshape(shape)
-            grid = VoxelGrid(tuple(origin), unit, shape)
-            if kind == "dynamic":
-                from mob_builder.scene.dynamic import read_dynamic
+        version = int(data["format"])
+        if version != SCENE_FORMAT:
+            raise SceneError(f"{path}: scene format {version}; this reader knows {SCENE_FORMAT}")
+        kind = str(data["kind"])
+        if kind not in ("static", "dynamic"):
+            raise SceneError(f"{path}: scene kind {kind!r} is not one this reader knows")
+        data = read_scene_members(path, ("shape", "origin", "unit"), MAX_SCENE_FIELD_BYTES)
+        shape = tuple(int(v) for v in np.asarray(data["shape"]).reshape(-1))
+        origin = np.asarray(data["origin"], dtype=np.float64).reshape(-1)
+        unit = float(data["unit"])
+        if len(shape) != 3 or min(shape) < 1 or origin.shape != (3,):
+            raise SceneError(f"{path}: shape {shape} / origin {origin.tolist()} are not a 3-D grid")
+        if not (math.isfinite(unit) and unit > 0) or not np.isfinite(origin).all():
+            raise SceneError(f"{path}: unit {unit} / origin {origin.tolist()} must be finite (unit > 0)")
+        count = shape[0] * shape[1] * shape[2]
+        if count > max_voxels:
+            raise SceneError(f"{path}: a {shape} volume is {count:,} voxels (limit {max_voxels:,})")
+        bits = np.asarray(read_scene_members(path, ("bits",), (count + 7) // 8)["bits"])
+        if bits.dtype != np.uint8 or bits.size != (count + 7) // 8:
+            raise SceneError(f"{path}: 'bits' holds {bits.size} {bits.dtype} values; a {shape} volume needs "
+                             f"{(count + 7) // 8} uint8")
+        from mob_builder.corpora.readers import read_npz
 
-                return read_dynamic(data, path, volume, grid, name, max_voxels)
-        except (ValueError, TypeError, KeyError, OSError) as exc:
-            if isinstance(exc, SceneError):
-                raise
-            raise SceneError(f"{path}: damaged scene file ({type(exc).__name__}: {exc})") from None
+        names = read_npz(path, optional=("name",), max_member_bytes=MAX_SCENE_FIELD_BYTES).get("name")
+        name = str(names) if names is not None else path.stem
+        volume = np.unpackbits(bits, count=count).astype(bool).reshape(shape)
+        grid = VoxelGrid(tuple(origin), unit, shape)
+        if kind == "dynamic":
+            from mob_builder.scene.dynamic import read_dynamic
+
+            return read_dynamic(path, volume, grid, name, max_voxels)
+    except (ValueError, TypeError, KeyError, OSError) as exc:
+        if isinstance(exc, SceneError):
+            raise
+        raise SceneError(f"{path}: damaged scene file ({type(exc).__name__}: {exc})") from None
     return StaticScene(volume, grid, name=name)

@@ -36,6 +36,11 @@ SAMPLE_SPACING = 0.4
 INSIDE_REFINE = 2
 #: Most surface samples a moving part may need (12 bytes each, posed every step).
 MAX_SAMPLES = 20_000_000
+#: Bounds on a rotating part's speed (degrees per second; 0 = still).
+MIN_DEG_PER_S = 1e-6
+MAX_DEG_PER_S = 3600.0
+#: Most moving parts a saved dynamic scene may have.
+MAX_SAVED_PARTS = 256
 
 
 # --- motions ------------------------------------------------------------------------------------
@@ -113,8 +118,13 @@ class Rotate(Motion):
         axis = _vector(spec.get("axis", [0, 0, 1]), 3, f"{where}.axis")
         if np.linalg.norm(axis) == 0:
             raise SceneError(f"{where}.axis: must not be zero")
+        speed = _number(spec["deg_per_s"], f"{where}.deg_per_s")
+        # a tiny non-zero speed makes the period 360 / speed overflow to inf (and the swept grid NaN)
+        if speed != 0 and not MIN_DEG_PER_S <= abs(speed) <= MAX_DEG_PER_S:
+            raise SceneError(f"{where}.deg_per_s: must be 0 (still) or between {MIN_DEG_PER_S:g} and "
+                             f"{MAX_DEG_PER_S:g} in magnitude, got {speed!r}")
         return cls(axis / np.linalg.norm(axis), _vector(spec.get("center", [0, 0, 0]), 3, f"{where}.center"),
-                   _number(spec["deg_per_s"], f"{where}.deg_per_s"), _number(spec.get("phase_deg", 0), where))
+                   speed, _number(spec.get("phase_deg", 0), where))
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         angle = math.radians(self.phase_deg + self.deg_per_s * t)
@@ -413,32 +423,47 @@ class DynamicScene(Scene):
         return path
 
 
-def read_dynamic(data, path: Path, base: np.ndarray, grid: VoxelGrid, name: str, max_voxels: int) -> DynamicScene:
-    """The moving parts of a saved dynamic scene (``data``: the open npz; base and grid already read)."""
-    from mob_builder.scene.base import _field
+def read_dynamic(path: Path, base: np.ndarray, grid: VoxelGrid, name: str, max_voxels: int) -> DynamicScene:
+    """The moving parts of the saved dynamic scene ``path`` (base volume and grid already read).
 
-    parts = []
-    for n in range(int(_field(data, "parts", path))):
-        shape = tuple(int(v) for v in np.asarray(_field(data, f"part{n}_shape", path)).reshape(-1))
-        origin = np.asarray(_field(data, f"part{n}_origin", path), dtype=np.float64).reshape(-1)
+    Every member's size is checked before it is decompressed: a part's ``inside`` bits against
+    its shape, its samples against :data:`MAX_SAMPLES`. The base volume and the parts together
+    hold at most ``max_voxels`` voxels, the parts at most :data:`MAX_SAMPLES` samples, and there
+    are at most :data:`MAX_SAVED_PARTS` parts."""
+    from mob_builder.scene.base import MAX_SCENE_FIELD_BYTES, read_scene_members
+
+    count_parts = int(read_scene_members(path, ("parts",), MAX_SCENE_FIELD_BYTES)["parts"])
+    if not 0 <= count_parts <= MAX_SAVED_PARTS:
+        raise SceneError(f"{path}: {count_parts} moving parts (0 to {MAX_SAVED_PARTS} allowed)")
+    parts, voxels, total_samples = [], base.size, 0
+    for n in range(count_parts):
+        fields = read_scene_members(path, tuple(f"part{n}_{k}" for k in ("name", "shape", "origin", "motion")),
+                                    MAX_SCENE_FIELD_BYTES)
+        shape = tuple(int(v) for v in np.asarray(fields[f"part{n}_shape"]).reshape(-1))
+        origin = np.asarray(fields[f"part{n}_origin"], dtype=np.float64).reshape(-1)
         if len(shape) != 3 or min(shape) < 1 or origin.shape != (3,) or not np.isfinite(origin).all():
             raise SceneError(f"{path}: part {n} has shape {shape} / origin {origin.tolist()}, not a 3-D grid")
         count = shape[0] * shape[1] * shape[2]
-        if count > max_voxels:
-            raise SceneError(f"{path}: part {n} is {count:,} voxels (limit {max_voxels:,})")
-        bits = np.asarray(_field(data, f"part{n}_bits", path))
+        voxels += count
+        if voxels > max_voxels:
+            raise SceneError(f"{path}: the volume and parts 0-{n} are {voxels:,} voxels together "
+                             f"(limit {max_voxels:,})")
+        bits = np.asarray(read_scene_members(path, (f"part{n}_bits",), (count + 7) // 8)[f"part{n}_bits"])
         if bits.dtype != np.uint8 or bits.size != (count + 7) // 8:
             raise SceneError(f"{path}: part {n} bits do not fill a {shape} volume")
-        samples = np.asarray(_field(data, f"part{n}_samples", path))
+        samples = np.asarray(read_scene_members(path, (f"part{n}_samples",), 12 * MAX_SAMPLES)[f"part{n}_samples"])
         if samples.dtype != np.float32 or samples.ndim != 2 or samples.shape[1] != 3 \
                 or not np.isfinite(samples).all():
             raise SceneError(f"{path}: part {n} samples must be finite float32 [S, 3]")
+        total_samples += len(samples)
+        if total_samples > MAX_SAMPLES:
+            raise SceneError(f"{path}: parts 0-{n} have {total_samples:,} surface samples (limit {MAX_SAMPLES:,})")
         try:
-            motion_spec = json.loads(str(_field(data, f"part{n}_motion", path)))
+            motion_spec = json.loads(str(fields[f"part{n}_motion"]))
         except json.JSONDecodeError as exc:
             raise SceneError(f"{path}: part {n} motion is not JSON ({exc})") from None
         motion = Motion.from_dict(motion_spec, f"{path}: part {n} motion")
         inside = np.unpackbits(bits, count=count).astype(bool).reshape(shape)
         part_grid = VoxelGrid(tuple(origin), grid.unit / INSIDE_REFINE, shape)
-        parts.append(MovingPart(str(_field(data, f"part{n}_name", path)), inside, part_grid, samples, motion))
+        parts.append(MovingPart(str(fields[f"part{n}_name"]), inside, part_grid, samples, motion))
     return DynamicScene(base, grid, parts, name=name)

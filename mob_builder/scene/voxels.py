@@ -82,6 +82,8 @@ def mesh_grid(lower: np.ndarray, upper: np.ndarray, unit: float, where: str, mar
         raise SceneError(f"{where}: voxel unit must be a positive number of metres, got {unit}")
     lower = np.asarray(lower, dtype=np.float64).copy()
     upper = np.asarray(upper, dtype=np.float64).copy()
+    if not (np.isfinite(lower).all() and np.isfinite(upper).all()):
+        raise SceneError(f"{where}: the scene's bounds {lower.tolist()} .. {upper.tolist()} are not finite")
     base = lower[2] if floor is None else min(lower[2], floor)
     lower[:2] -= margin
     upper[:2] += margin
