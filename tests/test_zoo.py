@@ -264,3 +264,29 @@ def test_an_incomplete_http_read_is_a_zoo_error(private_zoo, weights_file, tmp_p
     with pytest.raises(zoo.ZooError, match="download of t5 failed.*IncompleteRead"):
         zoo.download("t5", progress=False)
     assert not list((tmp_path / "cache").iterdir())
+
+
+def test_a_checkpoint_whose_config_misfits_its_tensors_is_refused_before_building(tmp_path, monkeypatch):
+    from hoi_controller import model as model_module
+    from hoi_controller.policy import PolicyError, load_policy
+    from hoi_controller.train import CHECKPOINT_VERSION
+    from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
+
+    config = PRESETS["tiny"].to_dict()
+    config["model"].update(d_model=1024, ff=4096, noise_dim=1024, encoder_layers=8)
+    path = tmp_path / "misfit.pt"
+    torch.save({"checkpoint_version": CHECKPOINT_VERSION, "step": 0,
+                "model": Controller(PRESETS["tiny"].model).state_dict(), "optimizer": {}, "scheduler": {},
+                "loader": {}, "rng": {}, "config": config, "feature_layout_version": FEATURE_LAYOUT_VERSION,
+                "stats": None}, path)
+    built = []
+    real_init = model_module.Controller.__init__
+
+    def counting_init(self, *args, **kwargs):
+        built.append(torch.empty(0).device.type)
+        real_init(self, *args, **kwargs)
+
+    monkeypatch.setattr(model_module.Controller, "__init__", counting_init)
+    with pytest.raises(PolicyError, match=r"misfit\.pt: .*wrong shape.*from the config"):
+        load_policy(path)
+    assert "cpu" not in built
