@@ -34,8 +34,10 @@ def run(store, out, steps, *extra, resume=False):
 
 
 @pytest.mark.slow
-def test_tiny_config_halves_the_loss_in_300_steps(demo_store, tmp_path):
-    history = run(demo_store, tmp_path / "run", 300)["history"]
+def test_tiny_config_halves_the_loss_in_60_steps(demo_store, tmp_path):
+    # the sampling ramp shortened to 100 iterations, so predictions are fed back (p > 0.4) by the end
+    history = run(demo_store, tmp_path / "run", 60, "train.sampling_ramp_epochs=1",
+                  "train.iterations_per_epoch=100")["history"]
     first = history[0]["total"]
     last = float(np.mean([r["total"] for r in history[-10:]]))
     assert last < 0.5 * first, (first, last)
