@@ -422,11 +422,7 @@ def write_plots(report: dict, paths: dict[str, list], out: Path, log=print) -> l
         ax.plot((edges[:-1] + edges[1:]) / 2, rate, marker="o", label=method)
     ax.set_xlabel("start-to-goal distance (m)")
     ax.set_ylabel("Suc %")
-    ax.legend()
-    fig.tight_layout()
-    written.append(out / "success.png")
-    fig.savefig(written[-1], dpi=100)
-    plt.close(fig)
+    written.append(_save(fig, ax, out / "success.png"))
     fig, ax = plt.subplots(figsize=(5, 3.5))
     corpora = sorted({c for row in report["rows"].values() for c in row["by_corpus"]})
     width = 0.8 / max(len(report["rows"]), 1)
@@ -435,11 +431,7 @@ def write_plots(report: dict, paths: dict[str, list], out: Path, log=print) -> l
                width, label=method)
     ax.set_xticks(np.arange(len(corpora)) + 0.4 - width / 2, corpora)
     ax.set_ylabel("Suc %")
-    ax.legend()
-    fig.tight_layout()
-    written.append(out / "corpora.png")
-    fig.savefig(written[-1], dpi=100)
-    plt.close(fig)
+    written.append(_save(fig, ax, out / "corpora.png"))
     fig, ax = plt.subplots(figsize=(5, 5))
     for method, tracks in paths.items():
         for n, track in enumerate(tracks[:4]):
@@ -448,12 +440,19 @@ def write_plots(report: dict, paths: dict[str, list], out: Path, log=print) -> l
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
+    written.append(_save(fig, ax, out / "paths.png"))
+    return written
+
+
+def _save(fig, ax, path: Path) -> Path:
+    """Legend, layout, ``path`` written (100 dpi) and the figure closed; returns ``path``."""
+    import matplotlib.pyplot as plt
+
     ax.legend()
     fig.tight_layout()
-    written.append(out / "paths.png")
-    fig.savefig(written[-1], dpi=100)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
-    return written
+    return path
 
 
 # --- the dynamic scene: walking through the revolving door ----------------------------------------
