@@ -213,10 +213,10 @@ class Controller(nn.Module):
             absent = absent + self.patch_embed
         if occupancy is None:
             return absent
-        cells = occupancy.to(like.dtype)  # [B, 15625] 0/1
         if self.patch_embed is None:
-            seen = self.occupancy_embed(cells)[:, None]  # [B, 1, d]
+            seen = self._embed_cells(occupancy, like)[:, None]  # [B, 1, d]
         else:
+            cells = occupancy.to(like.dtype)  # [B, 15625] 0/1
             p, m = CELLS // PATCH, PATCH
             cells = cells.reshape(b, p, m, p, m, p, m)  # [B, pi, ci, pj, cj, pk, ck]
             cells = cells.permute(0, 1, 3, 5, 2, 4, 6).reshape(b, p**3, m**3)  # [B, 125 patches, 125 cells]
@@ -224,3 +224,35 @@ class Controller(nn.Module):
         if occupancy_mask is None:
             return seen
         return torch.where(occupancy_mask[:, None, None], seen, absent)  # [B, n, d]
+
+    def _embed_cells(self, occupancy: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        """``[B, d]``: the one-token occupancy embedding ``W cells + b`` of ``occupancy [B, 15625]`` bool.
+
+        Training (gradients on) and GPUs take the dense product. Inference on CPU sums the weight
+        columns of each row's solid cells, or subtracts those of its free cells from the sum of
+        all columns when most are solid (an occupied 2 m cube is rarely half full): the same
+        product up to float rounding, reading a fraction of the 15,625 x d weights that the dense
+        product streams through memory for every row (at batch 1 it is most of the network's time).
+        """
+        layer = self.occupancy_embed
+        if torch.is_grad_enabled() or occupancy.device.type != "cpu" or occupancy.dtype != torch.bool:
+            return layer(occupancy.to(like.dtype))
+        columns = self._weight_columns()  # [15625, d] contiguous, and their sum [d]
+        flip = occupancy.sum(dim=1) * 2 > occupancy.shape[1]  # [B] mostly solid: sum the free cells
+        chosen = occupancy ^ flip[:, None]
+        rows, cells = chosen.nonzero(as_tuple=True)
+        offsets = torch.searchsorted(rows, torch.arange(occupancy.shape[0], device=rows.device))
+        picked = torch.nn.functional.embedding_bag(cells, columns[0], offsets, mode="sum")  # [B, d]
+        summed = torch.where(flip[:, None], columns[1] - picked, picked)
+        return (summed + layer.bias).to(like.dtype)
+
+    def _weight_columns(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The occupancy embedding's weight as contiguous columns ``[15625, d]`` and their sum ``[d]``,
+        kept until the weight changes (an optimizer step or a load bumps its version)."""
+        weight = self.occupancy_embed.weight
+        key = (weight.data_ptr(), weight._version, weight.device, weight.dtype)
+        cached = getattr(self, "_columns_cache", None)
+        if cached is None or cached[0] != key:
+            columns = weight.detach().t().contiguous()
+            cached = self._columns_cache = (key, (columns, columns.sum(dim=0)))
+        return cached[1]

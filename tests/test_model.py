@@ -222,3 +222,39 @@ def test_tiny_model_overfits_one_batch():
         losses.append(loss.item())
     print(f"\noverfit: loss {losses[0]:.3f} -> {losses[-1]:.4f} in 200 steps, {time.perf_counter() - start:.1f} s")
     assert losses[-1] < losses[0] / 10
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.08, 0.5, 0.93, 1.0])
+def test_inference_occupancy_embedding_equals_the_dense_product(fraction):
+    """The CPU inference path (sum of the solid cells' weight columns, or all columns less the
+    free cells') gives the layer's dense product, for sparse, full and mixed rows."""
+    torch.manual_seed(0)
+    model = Controller(load_config(None, [], preset="tiny").model).eval()
+    occupancy = torch.rand(6, 15625) < fraction
+    occupancy[0] = False
+    occupancy[1] = True
+    with torch.no_grad():
+        got = model._embed_cells(occupancy, torch.zeros(1))
+        want = model.occupancy_embed(occupancy.float())
+    assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_inference_occupancy_embedding_follows_weight_updates():
+    """Its cached weight columns are renewed after an optimizer step and after loading weights."""
+    torch.manual_seed(0)
+    model = Controller(load_config(None, [], preset="tiny").model)
+    occupancy = torch.rand(3, 15625) < 0.3
+    with torch.no_grad():
+        before = model._embed_cells(occupancy, torch.zeros(1))
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.01)
+    model.occupancy_embed(occupancy.float()).sum().backward()
+    optimizer.step()
+    with torch.no_grad():
+        after = model._embed_cells(occupancy, torch.zeros(1))
+        assert not torch.allclose(after, before)
+        assert torch.allclose(after, model.occupancy_embed(occupancy.float()), atol=1e-5, rtol=1e-5)
+        state = {k: v.clone() for k, v in model.state_dict().items()}
+        state["occupancy_embed.weight"].mul_(-1.0)
+        model.load_state_dict(state)
+        assert torch.allclose(model._embed_cells(occupancy, torch.zeros(1)),
+                              model.occupancy_embed(occupancy.float()), atol=1e-5, rtol=1e-5)

@@ -153,3 +153,41 @@ def test_a_rollout_prepares_its_batch_once(monkeypatch):
     terms = rollout_losses(model, batch, config, 1.0, torch.Generator().manual_seed(2))
     assert torch.isfinite(terms["total"]) and terms["field_speed"] > 0
     assert counts == {"unpack": 1, "coarsen": 1}
+
+
+def _lattice_cells_by_points(volumes, volume_index, ixy, iz, m, cells):
+    """Reference for lattice_cells: every lattice point looked up on its own (padded dense form,
+    outside = solid), then each cell the OR of its (m + 1)^3 block."""
+    b, n = ixy.shape[0], ixy.shape[1]
+    ijk = torch.cat([ixy[:, :, :, None, :].expand(b, n, n, n, 2),
+                     iz[:, None, None, :, None].expand(b, n, n, n, 1)], dim=-1)
+    shapes, starts = volumes.shapes[volume_index], volumes.starts[volume_index]
+    solid = volumes.solid[padded_index(ijk, shapes[:, None, None, None, :], starts[:, None, None, None])]
+    out = torch.zeros((b, cells, cells, cells), dtype=torch.bool)
+    for i in range(cells):
+        for j in range(cells):
+            block = solid[:, i * m:i * m + m + 1, j * m:j * m + m + 1]
+            for k in range(cells):
+                out[:, i, j, k] = block[..., k * m:k * m + m + 1].flatten(1).any(1)
+    return out
+
+
+@pytest.mark.parametrize("m, heights", [(2, (7, 30)), (3, (61, 62, 63, 64, 130))])
+def test_lattice_cells_is_the_or_of_each_cells_lattice_points(m, heights):
+    """Column words (63 bits a word: columns of 1, 2 and 3 words) give what looking up every
+    lattice point gives, for indices inside, across and outside the volumes."""
+    rng = np.random.default_rng(m)
+    dense = [rng.random((9, 11, h)) < 0.004 for h in heights]
+    volumes = SceneVolumes.from_dense(dense, np.zeros((len(dense), 3)), np.full(len(dense), 0.04))
+    cells, b = 4, 12
+    n = cells * m + 1
+    volume_index = torch.as_tensor(rng.integers(0, len(dense), b))
+    ixy = torch.as_tensor(rng.integers(-1, 11, (b, n, n, 2)))
+    tall = np.asarray(heights)[volume_index.numpy()]
+    start = torch.as_tensor(rng.integers(-3, tall - n // 2))[:, None]  # some bands cross the bottom or top
+    iz = start + torch.cumsum(torch.as_tensor(rng.integers(0, 2, (b, n))), dim=1)  # steps of 0 or 1 voxel
+    got = volumes.lattice_cells(volume_index, ixy, iz, m, cells)
+    want = _lattice_cells_by_points(volumes, volume_index, ixy, iz, m, cells)
+    assert got.shape == (b, cells, cells, cells)
+    assert torch.equal(got, want)
+    assert 0 < int(want.sum()) < want.numel()  # both solid and free cells were tested

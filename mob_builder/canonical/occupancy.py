@@ -5,7 +5,10 @@ the canonical frame (x right, y forward, z up), centred at the root (height incl
 shifted ``cells / 4`` cells (0.5 m) forward. A cell is **occupied** when it intersects solid
 scene: we test a lattice of ``(m + 1)^3`` points spanning the closed cell, corners included,
 spaced ``cell_size / m`` with ``m = ceil(cell_size / unit)`` (27 points at a 4 cm scene unit;
-neighbouring cells share their boundary points, so a grid costs ``(25 m + 1)^3`` lookups).
+neighbouring cells share their boundary points). The lattice is separable (the canonical frame
+only turns about z), so it is read as ``(25 m + 1)^2`` z columns of bits, one lookup each: a
+cell is solid iff the OR of its ``(m + 1)^2`` columns has a solid bit between its lowest and
+highest test heights (:meth:`~mob_builder.canonical.volumes.SceneVolumes.lattice_cells`).
 Points no further apart than a scene voxel mean every voxel that meets an axis-aligned cell
 holds one of them, so the test is exact for headings that are multiples of 90 degrees; it
 never marks a cell that touches no solid voxel, and at other headings it misses voxels that
@@ -91,8 +94,8 @@ def canonical_occupancy(volumes: SceneVolumes, volume_index: torch.Tensor, root:
 
     ``"intersect"``: all scene volumes of one call must share one unit (the test lattice
     depends on it). The test points of all cells form one lattice of ``(cells * m + 1)^3``
-    points (neighbouring cells share their faces), so each point is looked up once and each
-    cell is the OR of its ``(m+1)^3`` block. ``"centre"``: one lookup per cell centre in the
+    points (neighbouring cells share their faces); each cell is the OR of its ``(m+1)^3``
+    block, read column by column (module docstring). ``"centre"``: one lookup per cell centre in the
     volumes coarsened to ``cell_size`` (kept on ``volumes``, shared with the field at 8 cm).
     """
     _forward_shift(cells, rule)  # names an unknown rule
@@ -119,13 +122,8 @@ def canonical_occupancy(volumes: SceneVolumes, volume_index: torch.Tensor, root:
         unit = volumes.units[vol].to(dtype)
         ixy = voxel_index(world_xy, origin[:, None, None, :2], unit[:, None, None, None])  # [b, L, L, 2]
         iz = voxel_index(world_z, origin[:, 2:3], unit[:, None])  # [b, L]
-        solid = volumes.lattice_solid(vol, ixy, iz)  # [b, L, L, L], outside the volume = solid
-        # each cell is the OR of its (m+1)^3 block of lattice points (blocks overlap by one), taken
-        # as the max over uint8 views: the same result, 2.6x faster than bool any() on CPU
-        block = solid.view(torch.uint8)
-        for axis in (1, 2, 3):
-            block = block.unfold(axis, m + 1, m).amax(dim=-1)
-        out.append(block.flatten(1).view(torch.bool))
+        block = volumes.lattice_cells(vol, ixy, iz, m, cells)  # [b, cells, cells, cells]
+        out.append(block.flatten(1))
     return torch.cat(out) if out else torch.zeros((0, cells**3), dtype=torch.bool, device=device)
 
 

@@ -19,6 +19,9 @@ share one preparation per batch and it is freed with the batch:
   without a bounds test;
 * ``column_prefix [N]``: per padded voxel, the solid voxels at or below it in its z column
   (two lookups count a column's solid voxels in any band, :meth:`SceneVolumes.column_counts`);
+* ``column_words [C, W]`` int64: each padded z column's solid flags as bits, 63 to a word
+  (padded height ``p`` is bit ``p % 63`` of word ``p // 63``), so one lookup reads a whole
+  column and an OR of words is the union of columns (canonical occupancy, :meth:`SceneVolumes.lattice_cells`);
 * :meth:`SceneVolumes.of` ``(volumes, unit)``: the volumes coarsened to ``unit`` (what the
   field reads), one per factor set.
 """
@@ -123,6 +126,7 @@ class SceneVolumes:
         self._solid: torch.Tensor | None = None
         self._starts: torch.Tensor | None = None
         self._prefix: torch.Tensor | None = None
+        self._words: torch.Tensor | None = None
         self._coarse: dict[tuple[int, ...], SceneVolumes] = {}
 
     # -- making and moving ----------------------------------------------------------------
@@ -170,7 +174,7 @@ class SceneVolumes:
         return self._map(lambda t: t.pin_memory())
 
     def __getstate__(self) -> dict:
-        state = dict(self.__dict__, _prefix=None, _coarse={})
+        state = dict(self.__dict__, _prefix=None, _words=None, _coarse={})
         if self.bits is not None:  # the packed form is enough: leave the dense one out of the pickle
             state.update(_solid=None, _starts=None)
         return state
@@ -205,6 +209,23 @@ class SceneVolumes:
         if self._prefix is None:
             self._prefix = _column_prefix(self.solid, self.starts, self.shapes)
         return self._prefix
+
+    @property
+    def column_words(self) -> torch.Tensor:
+        """``[C, W]`` int64: the padded z columns of all volumes as bits (module docstring).
+
+        Column ``(i, j)`` (padded indices) of volume ``v`` is row ``column_starts[v] + i (Y + 2) + j``;
+        ``W = ceil(max padded height / 63)``; bits above a column's padded height are 0.
+        """
+        if self._words is None:
+            self._words, self._column_starts = _column_words(self.solid, self.starts, self.shapes)
+        return self._words
+
+    @property
+    def column_starts(self) -> torch.Tensor:
+        """``[V]`` int64: first row of each volume in :attr:`column_words`."""
+        self.column_words
+        return self._column_starts
 
     def _unpack(self) -> None:
         parts, starts, total = [], [], 0
@@ -268,17 +289,36 @@ class SceneVolumes:
         """Solid flags ``[B, ...]`` at world ``points [B, ..., 3]`` (m; outside a volume = solid)."""
         return self.solid_voxels(volume_index, self.voxel_index(volume_index, points))
 
-    def lattice_solid(self, volume_index: torch.Tensor, ixy: torch.Tensor, iz: torch.Tensor) -> torch.Tensor:
-        """Solid flags ``[b, L, L, L]`` of the voxels ``(ixy, iz)`` (any range; outside = solid).
+    def lattice_cells(self, volume_index: torch.Tensor, ixy: torch.Tensor, iz: torch.Tensor, m: int,
+                      cells: int) -> torch.Tensor:
+        """Cells ``[b, cells, cells, cells]`` bool of a separable test lattice: cell ``(i, j, k)`` is
+        solid if any lattice voxel ``(ixy[a, c], iz[e])`` with ``a in [i m, i m + m]``, ``c in
+        [j m, j m + m]``, ``e in [k m, k m + m]`` is (any index range; outside = solid).
 
-        A separable lattice: ``ixy [b, L, L, 2]`` horizontal voxel indices, ``iz [b, L]`` heights,
-        of volumes ``volume_index [b]`` (canonical occupancy's test points).
+        ``ixy [b, L, L, 2]`` horizontal voxel indices and ``iz [b, L]`` nondecreasing heights
+        (``L = cells m + 1``) of volumes ``volume_index [b]`` (canonical occupancy's test points).
+        Consecutive heights must differ by at most one voxel, so a cell's heights are every voxel
+        from ``iz[k m]`` to ``iz[k m + m]``: the cell is then solid iff the union of its lattice
+        columns has a solid bit in that band. One column-word lookup per lattice column, an OR
+        over each cell's ``(m + 1)^2`` columns, and one mask per cell height: the same result as
+        looking up all ``L^3`` points and OR-ing each cell's block, at about 1/20 of the cost.
         """
+        words, starts = self.column_words, self.column_starts
         shapes = self.shapes[volume_index]  # [b, 3]
-        column = padded_column(ixy[..., 0], ixy[..., 1], shapes[:, None, None, :],
-                               self.starts[volume_index][:, None, None])  # [b, L, L]
-        height = padded_height(iz, shapes[:, 2:3])  # [b, L]
-        return self.solid[column[..., None] + height[:, None, None, :]]
+        i = torch.minimum((ixy[..., 0] + 1).clamp(min=0), shapes[:, None, None, 0] + 1)  # padded, onto the border
+        j = torch.minimum((ixy[..., 1] + 1).clamp(min=0), shapes[:, None, None, 1] + 1)
+        rows = starts[volume_index][:, None, None] + i * (shapes[:, None, None, 1] + 2) + j  # [b, L, L]
+        union = words[rows]  # [b, L, L, W]
+        for axis in (1, 2):  # each cell's (m + 1) columns along x, then y (blocks share their ends)
+            block = union.narrow(axis, 0, cells * m).unflatten(axis, (cells, m))  # [.., cells, m, ..]
+            tail = union[(slice(None),) * axis + (slice(m, None, m),)]  # lattice (i + 1) m: the shared end
+            union = _or_reduce(block, axis + 1) | tail  # [.., cells, ..]
+        height = shapes[:, 2:3] + 1  # top padded height
+        low = torch.minimum((iz[:, 0:cells * m:m] + 1).clamp(min=0), height)  # [b, cells] padded, inclusive
+        high = torch.minimum((iz[:, m::m] + 1).clamp(min=0), height)
+        band = _bit_band(low, high, words.shape[1])  # [b, cells, W]
+        hit = union[:, :, :, None, :] & band[:, None, None, :, :]  # [b, cells, cells, cells, W]
+        return (hit != 0).any(dim=-1)
 
     def column_counts(self, volume_index: torch.Tensor, ixy: torch.Tensor, k_low: torch.Tensor,
                       k_high: torch.Tensor) -> torch.Tensor:
@@ -300,6 +340,51 @@ class SceneVolumes:
         inside = torch.where((hi > 0)[:, None], top, 0) - torch.where((lo > 0)[:, None], bottom, 0)
         beyond = (high - low).clamp(min=0) - (hi - lo)  # [B] band voxels above or below the volume
         return inside + beyond[:, None]
+
+
+WORD_BITS = 63  # bits per column word: int64 without its sign bit, so words are plain non-negative sums
+
+
+def _column_words(solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tensor,
+                  slab_voxels: int = 1 << 22) -> tuple[torch.Tensor, torch.Tensor]:
+    """The padded columns of ``solid`` as int64 bit words (``SceneVolumes.column_words``) and each
+    volume's first row; built in x slabs of about ``slab_voxels`` voxels to bound the temporaries."""
+    padded = (shapes + 2).tolist()
+    height = max((p[2] for p in padded), default=1)
+    width = -(-height // WORD_BITS)
+    weights = torch.ones(WORD_BITS, dtype=torch.int64, device=solid.device) << torch.arange(
+        WORD_BITS, dtype=torch.int64, device=solid.device)
+    rows = [p[0] * p[1] for p in padded]
+    column_starts = torch.tensor([0] + rows[:-1], dtype=torch.int64, device=solid.device).cumsum(0)[:len(rows)]
+    words = torch.zeros((sum(rows), width), dtype=torch.int64, device=solid.device)
+    for v, (start, (px, py, pz)) in enumerate(zip(starts.tolist(), padded)):
+        volume = solid[start:start + px * py * pz].view(px, py, pz)
+        first = int(column_starts[v])
+        step = max(1, slab_voxels // max(py * width * WORD_BITS, 1))
+        for x in range(0, px, step):
+            slab = volume[x:x + step]  # [s, py, pz]
+            bits = torch.zeros((slab.shape[0], py, width * WORD_BITS), dtype=torch.int64, device=solid.device)
+            bits[..., :pz] = slab
+            out = words[first + x * py:first + (x + slab.shape[0]) * py]
+            out.copy_((bits.view(-1, width, WORD_BITS) * weights).sum(-1))
+    return words, column_starts
+
+
+def _or_reduce(words: torch.Tensor, dim: int) -> torch.Tensor:
+    """Bitwise OR of integer ``words`` along ``dim`` (torch has no OR reduction)."""
+    out = words.select(dim, 0)
+    for k in range(1, words.shape[dim]):
+        out = out | words.select(dim, k)
+    return out
+
+
+def _bit_band(low: torch.Tensor, high: torch.Tensor, width: int) -> torch.Tensor:
+    """Words ``[..., width]`` int64 with bits ``low .. high`` (inclusive, ``[...]`` int64) set, 63 bits a word."""
+    first = torch.arange(width, dtype=torch.int64, device=low.device) * WORD_BITS  # [W]
+    a = (low[..., None] - first).clamp(0, WORD_BITS)  # first bit in each word
+    e = (high[..., None] + 1 - first).clamp(0, WORD_BITS)  # one past the last bit
+    below = torch.tensor([(1 << n) - 1 for n in range(WORD_BITS + 1)], dtype=torch.int64, device=low.device)
+    return below[e] & ~below[a]
 
 
 def _column_prefix(solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tensor) -> torch.Tensor:
