@@ -36,6 +36,10 @@ from mob_builder.canonical.occupancy import CELLS, NUM_CELLS
 from mob_builder.canonical.volumes import SceneVolumes
 
 PATCH = 5  # cells per patch edge in the 125-token occupancy mode (5^3 patches of 5^3 cells)
+#: CPU inference embeds occupancy sparsely up to this batch, for widths from SPARSE_EMBED_WIDTH
+#: (:meth:`Controller._embed_cells`; measured crossover: 16 rows at d = 512, none at d = 64)
+SPARSE_EMBED_ROWS = 8
+SPARSE_EMBED_WIDTH = 256
 STD_FLOOR = 1e-6  # features with a smaller std are left unscaled (std taken as 1)
 
 
@@ -228,14 +232,17 @@ class Controller(nn.Module):
     def _embed_cells(self, occupancy: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         """``[B, d]``: the one-token occupancy embedding ``W cells + b`` of ``occupancy [B, 15625]`` bool.
 
-        Training (gradients on) and GPUs take the dense product. Inference on CPU sums the weight
-        columns of each row's solid cells, or subtracts those of its free cells from the sum of
-        all columns when most are solid (an occupied 2 m cube is rarely half full): the same
-        product up to float rounding, reading a fraction of the 15,625 x d weights that the dense
-        product streams through memory for every row (at batch 1 it is most of the network's time).
+        Training (gradients on), GPUs and large batches take the dense product. Small inference
+        batches on CPU (at most :data:`SPARSE_EMBED_ROWS` rows, ``d >= SPARSE_EMBED_WIDTH``) sum
+        the weight columns of each row's solid cells, or subtract those of its free cells from
+        the sum of all columns when most are solid: the same product up to float rounding,
+        reading a fraction of the 15,625 x d weights that a small dense product streams through
+        memory (paper config, 1 thread, 12 % solid: 2.3 ms against 4.3 at batch 1, even at 16,
+        dense ahead from there and for narrow models).
         """
         layer = self.occupancy_embed
-        if torch.is_grad_enabled() or occupancy.device.type != "cpu" or occupancy.dtype != torch.bool:
+        if (torch.is_grad_enabled() or occupancy.device.type != "cpu" or occupancy.dtype != torch.bool
+                or occupancy.shape[0] > SPARSE_EMBED_ROWS or self.config.d_model < SPARSE_EMBED_WIDTH):
             return layer(occupancy.to(like.dtype))
         columns = self._weight_columns()  # [15625, d] contiguous, and their sum [d]
         flip = occupancy.sum(dim=1) * 2 > occupancy.shape[1]  # [B] mostly solid: sum the free cells

@@ -115,10 +115,14 @@ def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints:
     shapes = volumes.shapes[volume_index][:, None, :]
     flat = padded_index(ijk, shapes, volumes.starts[volume_index][:, None])  # [N, P]
     solid = volumes.solid[flat]
-    flat = torch.where(solid, flat, torch.full_like(flat, -1)).sort(dim=1).values
-    distinct = torch.ones_like(solid)
-    distinct[:, 1:] = flat[:, 1:] != flat[:, :-1]
-    return (distinct & (flat >= 0)).sum(dim=1)
+    count = torch.zeros(joints.shape[0], dtype=torch.int64, device=joints.device)
+    rows = solid.any(dim=1).nonzero().flatten()  # most bodies touch nothing: sort only the others
+    if rows.numel():
+        flat = torch.where(solid[rows], flat[rows], torch.full_like(flat[rows], -1)).sort(dim=1).values
+        distinct = torch.ones_like(flat, dtype=torch.bool)
+        distinct[:, 1:] = flat[:, 1:] != flat[:, :-1]
+        count[rows] = (distinct & (flat >= 0)).sum(dim=1)
+    return count
 
 
 def _concat(volumes: list[SceneVolumes]) -> SceneVolumes:

@@ -229,20 +229,22 @@ def test_inference_occupancy_embedding_equals_the_dense_product(fraction):
     """The CPU inference path (sum of the solid cells' weight columns, or all columns less the
     free cells') gives the layer's dense product, for sparse, full and mixed rows."""
     torch.manual_seed(0)
-    model = Controller(load_config(None, [], preset="tiny").model).eval()
+    config = load_config(None, ["model.d_model=256", "model.heads=2"], preset="tiny")
+    model = Controller(config.model).eval()
     occupancy = torch.rand(6, 15625) < fraction
     occupancy[0] = False
     occupancy[1] = True
     with torch.no_grad():
         got = model._embed_cells(occupancy, torch.zeros(1))
         want = model.occupancy_embed(occupancy.float())
+    assert hasattr(model, "_columns_cache")  # the sparse path ran
     assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
 
 
 def test_inference_occupancy_embedding_follows_weight_updates():
     """Its cached weight columns are renewed after an optimizer step and after loading weights."""
     torch.manual_seed(0)
-    model = Controller(load_config(None, [], preset="tiny").model)
+    model = Controller(load_config(None, ["model.d_model=256", "model.heads=2"], preset="tiny").model)
     occupancy = torch.rand(3, 15625) < 0.3
     with torch.no_grad():
         before = model._embed_cells(occupancy, torch.zeros(1))

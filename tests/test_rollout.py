@@ -303,3 +303,28 @@ def test_a_scene_finer_than_the_lattice_allows_is_refused_by_name_and_unit(polic
         engine.set_scene(ids, fine)
     at_the_limit = StaticScene(np.zeros((4, 4, 4), bool), VoxelGrid((0.0, 0.0, 0.0), 0.02, (4, 4, 4)), "ok")
     engine.set_scene(ids, at_the_limit)  # 0.02 m: 4 test points per cell edge, accepted
+
+
+def test_penetrated_voxels_counts_distinct_solid_voxels_per_body():
+    """Per body, the number of distinct solid voxels its body points fall in (a set, counted in
+    numpy here), for a body clear of solid, one inside a wall, and one standing past the edge (the
+    world outside is solid, one voxel deep: points beyond it share the border voxel next to them)."""
+    from hoi_controller.rollout import body_points, penetrated_voxels
+    from mob_builder.canonical.volumes import SceneVolumes
+
+    rng = np.random.default_rng(3)
+    solid = np.zeros((50, 50, 30), bool)
+    solid[30:, :, :] = True  # a wall filling x >= 1.2 m
+    volumes = SceneVolumes.from_dense([solid], [[0.0, 0.0, 0.0]], [0.04])
+    base = rng.uniform(-0.3, 0.3, (22, 3)) + [0.0, 0.0, 0.9]
+    joints = torch.as_tensor(np.stack([base + [0.6, 1.0, 0.0], base + [1.25, 1.0, 0.0], base + [0.2, 1.95, 0.0]]))
+    got = penetrated_voxels(volumes, torch.zeros(3, dtype=torch.int64), joints)
+    points = body_points(joints).numpy()
+    want = []
+    for body in points:
+        ijk = np.clip(np.floor(body / 0.04).astype(int), -1, solid.shape)
+        inside = np.all((ijk >= 0) & (ijk < solid.shape), axis=1)
+        hit = {tuple(v) for v, ok in zip(ijk, inside) if not ok or solid[tuple(v)]}
+        want.append(len(hit))
+    assert got.tolist() == want
+    assert want[0] == 0 and want[1] > 0 and want[2] > 0

@@ -317,6 +317,8 @@ class SceneVolumes:
         low = torch.minimum((iz[:, 0:cells * m:m] + 1).clamp(min=0), height)  # [b, cells] padded, inclusive
         high = torch.minimum((iz[:, m::m] + 1).clamp(min=0), height)
         band = _bit_band(low, high, words.shape[1])  # [b, cells, W]
+        if words.shape[1] == 1:  # columns of up to 61 voxels (2.4 m at 4 cm): no reduction over words
+            return (union[:, :, :, None, 0] & band[:, None, None, :, 0]) != 0
         hit = union[:, :, :, None, :] & band[:, None, None, :, :]  # [b, cells, cells, cells, W]
         return (hit != 0).any(dim=-1)
 
