@@ -80,6 +80,34 @@ def time_naive(policy: Policy, scene, positions, headings, device, steps: int) -
     return (time.perf_counter() - start) / steps
 
 
+def network_flops(controller: Controller, device) -> float:
+    """Floating-point operations of one agent-step of the network (torch's FLOP counter, batch 8)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    n = 8
+    args = (torch.zeros(n, 269, device=device), torch.zeros(n, 37, device=device), torch.zeros(n, 15, device=device),
+            torch.ones(n, 5, dtype=torch.bool, device=device), torch.zeros(n, 25**3, dtype=torch.bool, device=device),
+            torch.ones(n, dtype=torch.bool, device=device), torch.zeros(n, controller.config.noise_dim, device=device))
+    with FlopCounterMode(display=False) as counter:  # dense path: the counter needs autograd on
+        controller(*args)
+    return counter.get_total_flops() / n
+
+
+def matmul_rate(device, size: int = 2048, repeats: int = 8) -> float:
+    """FLOP/s of a float32 ``size``-cubed matrix product on ``device``: the arithmetic ceiling."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    a @ b
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return 2 * size**3 * repeats / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="paper", choices=["paper", "tiny"])
@@ -115,6 +143,10 @@ def main() -> None:
         print(f"| {n:,} | {seconds * 1e3:.1f} | {rate:,.0f} | {rate / (10 * n):.2f} | {split['occupancy'] * 1e3:.1f} | "
               f"{split['network'] * 1e3:.1f} | {split['field'] * 1e3:.1f} | {split['other'] * 1e3:.1f} | "
               f"{naive or 'not run'} | {ratio or '-'} |")
+    flops, rate = network_flops(controller, device), matmul_rate(device)
+    print(f"network: {flops / 1e6:.1f} MFLOP per agent-step; this device's float32 matrix product runs at "
+          f"{rate / 1e9:.1f} GFLOP/s, so the network alone keeps at most {rate / (10 * flops):,.0f} agents at "
+          f"10 Hz (arithmetic ceiling, before occupancy, field and the rest)")
     print("goals: batch-1 step under 10 ms on CPU; 64 agents in real time (x real time >= 1) on 2 CPU cores; "
           "10,000 agents in real time on one GPU")
 
