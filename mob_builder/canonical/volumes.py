@@ -77,9 +77,14 @@ def padded_column(i: torch.Tensor, j: torch.Tensor, shapes: torch.Tensor, starts
     (unpadded) and starts ``[...]`` of the volumes each index reads, broadcasting with ``i, j``.
     """
     stride = padded_strides(shapes)
-    i = torch.minimum((i + 1).clamp(min=0), shapes[..., 0] + 1)
-    j = torch.minimum((j + 1).clamp(min=0), shapes[..., 1] + 1)
+    i, j = padded_ij(i, j, shapes)
     return i * stride[..., 0] + j * stride[..., 1] + starts
+
+
+def padded_ij(i: torch.Tensor, j: torch.Tensor, shapes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Padded horizontal indices of voxel column ``(i, j)`` (any range, clamped onto the solid border)."""
+    return (torch.minimum((i + 1).clamp(min=0), shapes[..., 0] + 1),
+            torch.minimum((j + 1).clamp(min=0), shapes[..., 1] + 1))
 
 
 def padded_height(k: torch.Tensor, height: torch.Tensor) -> torch.Tensor:
@@ -301,12 +306,11 @@ class SceneVolumes:
         from ``iz[k m]`` to ``iz[k m + m]``: the cell is then solid iff the union of its lattice
         columns has a solid bit in that band. One column-word lookup per lattice column, an OR
         over each cell's ``(m + 1)^2`` columns, and one mask per cell height: the same result as
-        looking up all ``L^3`` points and OR-ing each cell's block, at about 1/20 of the cost.
+        looking up all ``L^3`` points and OR-ing each cell's block, with ``L^2`` lookups instead of ``L^3``.
         """
         words, starts = self.column_words, self.column_starts
         shapes = self.shapes[volume_index]  # [b, 3]
-        i = torch.minimum((ixy[..., 0] + 1).clamp(min=0), shapes[:, None, None, 0] + 1)  # padded, onto the border
-        j = torch.minimum((ixy[..., 1] + 1).clamp(min=0), shapes[:, None, None, 1] + 1)
+        i, j = padded_ij(ixy[..., 0], ixy[..., 1], shapes[:, None, None, :])
         rows = starts[volume_index][:, None, None] + i * (shapes[:, None, None, 1] + 2) + j  # [b, L, L]
         union = words[rows]  # [b, L, L, W]
         for axis in (1, 2):  # each cell's (m + 1) columns along x, then y (blocks share their ends)
