@@ -108,6 +108,20 @@ def matmul_rate(device, size: int = 2048, repeats: int = 8) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start)
 
 
+def read_rate(device, megabytes: int = 512) -> float:
+    """Bytes/s of summing a ``megabytes`` float32 tensor on ``device`` (memory streaming rate)."""
+    data = torch.ones(megabytes * 2**18, device=device)
+    data.sum()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(4):
+        data.sum()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return 4 * data.numel() * 4 / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="paper", choices=["paper", "tiny"])
@@ -147,6 +161,11 @@ def main() -> None:
     print(f"network: {flops / 1e6:.1f} MFLOP per agent-step; this device's float32 matrix product runs at "
           f"{rate / 1e9:.1f} GFLOP/s, so the network alone keeps at most {rate / (10 * flops):,.0f} agents at "
           f"10 Hz (arithmetic ceiling, before occupancy, field and the rest)")
+    dense = sum(p.numel() * p.element_size() for name, p in controller.named_parameters()
+                if not name.startswith("occupancy_embed."))
+    stream = read_rate(device)
+    print(f"batch 1: the network reads its {dense / 1e6:.0f} MB of weights besides the occupancy embedding every "
+          f"step; at this device's {stream / 1e9:.1f} GB/s streaming rate that alone takes {dense / stream * 1e3:.1f} ms")
     print("goals: batch-1 step under 10 ms on CPU; 64 agents in real time (x real time >= 1) on 2 CPU cores; "
           "10,000 agents in real time on one GPU")
 
