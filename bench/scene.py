@@ -8,7 +8,9 @@ Run: ``python bench/scene.py [--unit 0.04] [--steps 50]``. Uses ``../shared/data
 * the TRUMANS room twice side by side (about 100 m2 of floor) by the new path, floor
   detected, with the process's peak memory (run first; the old path is out of reach there);
 * the revolving-door preset (10 m x 10 m, three moving parts): milliseconds per
-  ``occupancy_at`` step on the CPU, and on CUDA when present.
+  ``occupancy_at`` step (distinct times) on the CPU, and on CUDA when present, against the
+  previous step (:func:`previous_step`: a fresh copy of the whole padded base per step, samples
+  posed component by component), which gives the same voxels.
 """
 
 from __future__ import annotations
@@ -37,6 +39,53 @@ def old_path(mesh, grid: VoxelGrid) -> np.ndarray:
     vox = MotionVoxelizer(grid, faces, fill=True)
     vox.add(np.asarray(vertices, dtype=np.float32)[None])
     return vox.result()
+
+
+def previous_state(door, device) -> dict:
+    """What :func:`previous_step` reads, prepared once: the padded base, rest volumes, samples."""
+    import torch
+
+    return {"padded": torch.as_tensor(np.pad(door.base, 1, constant_values=True), device=device),
+            "inside": [torch.as_tensor(np.pad(p.inside, 1), device=device) for p in door.parts],
+            "samples": [torch.as_tensor(np.ascontiguousarray(p.samples.T), device=device) for p in door.parts]}
+
+
+def previous_step(door, t: float, state: dict):
+    """The dynamic step as it was: the whole padded base copied, then per part its samples posed
+    by components and its posed box looked up voxel by voxel in its rest volume."""
+    import torch
+
+    grid, unit = door.grid, door.grid.unit
+    origin, shape = np.asarray(grid.origin), np.asarray(grid.shape)
+    out = state["padded"].clone()
+    for part, inside, samples in zip(door.parts, state["inside"], state["samples"]):
+        rotation, offset = part.motion.pose(float(t))
+        scale = 1.0 / unit
+        shift = (offset - origin) * scale
+        ix, iy, iz = (torch.floor(samples[0] * float(rotation[k, 0] * scale) + samples[1] * float(rotation[k, 1] * scale)
+                                  + samples[2] * float(rotation[k, 2] * scale) + float(shift[k] + 1.0))
+                      .clamp_(0, int(shape[k]) + 1) for k in range(3))
+        flat = (ix.mul_(float(shape[1] + 2)).add_(iy)).mul_(float(shape[2] + 2)).add_(iz)
+        out.view(-1)[flat.to(torch.int64)] = True
+        lo, hi = np.asarray(part.grid.origin), part.grid.upper
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        posed = corners @ rotation.T + offset
+        first = np.clip(np.floor((posed.min(0) - origin) / unit).astype(np.int64), 0, shape)
+        last = np.clip(np.ceil((posed.max(0) - origin) / unit).astype(np.int64), 0, shape)
+        if (last <= first).any():
+            continue
+        axes = [torch.arange(int(first[a]), int(last[a]), dtype=torch.float32, device=out.device) for a in range(3)]
+        fine = part.grid.unit
+        local = torch.as_tensor(lo, dtype=torch.float32, device=out.device)
+        rt = torch.as_tensor(rotation.T, dtype=torch.float32, device=out.device)
+        base = torch.as_tensor(origin - offset, dtype=torch.float32, device=out.device)
+        ci = [base[a] + (axes[a] + 0.5) * unit for a in range(3)]
+        cx, cy, cz = torch.meshgrid(ci[0], ci[1], ci[2], indexing="ij")
+        li = [torch.floor((rt[k, 0] * cx + rt[k, 1] * cy + rt[k, 2] * cz - local[k]) / fine + 1)
+              .clamp_(0, inside.shape[k] - 1).to(torch.int64) for k in range(3)]
+        out[1 + int(first[0]):1 + int(last[0]), 1 + int(first[1]):1 + int(last[1]),
+            1 + int(first[2]):1 + int(last[2])] |= inside[li[0], li[1], li[2]]
+    return out
 
 
 CPU_SECONDS: dict[str, float] = {}
@@ -98,20 +147,29 @@ def main() -> None:
     door = preset_scene("revolving-door", unit=unit)
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for device in devices:
-        for t in range(5):  # warm up: device state prepared once
-            door.occupancy_at(0.1 * t, device=device)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        start, cpu = time.perf_counter(), time.process_time()
-        for step in range(args.steps):
-            volumes = door.occupancy_at(0.1 * step, device=device)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        per_step = (time.perf_counter() - start) / args.steps
-        name = f"revolving door step ({device}), {len(door.parts)} moving parts"
-        CPU_SECONDS[name] = (time.process_time() - cpu) / args.steps
-        rows.append((name, per_step,
-                     f"{' x '.join(map(str, door.grid.shape))} voxels, {len(volumes)} volume"))
+        state = previous_state(door, device)
+        same = all(bool(torch.equal(previous_step(door, 0.37 * k, state).view(-1),
+                                    door.occupancy_at(0.37 * k, device=device).solid)) for k in range(4))
+        for label, step in (("previous", lambda t: previous_step(door, t, state)),
+                            ("new", lambda t: door.occupancy_at(t, device=device))):
+            for t in range(5):  # warm up: device state prepared once
+                step(0.1 * t + 0.01)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            start, cpu = time.perf_counter(), time.process_time()
+            for k in range(args.steps):
+                step(0.1 * k + 0.05)  # a new time each step: nothing comes from the recent volumes
+            if device == "cuda":
+                torch.cuda.synchronize()
+            per_step = (time.perf_counter() - start) / args.steps
+            name = f"revolving door step ({device}), {len(door.parts)} moving parts, {label}"
+            CPU_SECONDS[name] = (time.process_time() - cpu) / args.steps
+            if label == "previous":
+                before = per_step
+                note = f"{' x '.join(map(str, door.grid.shape))} voxels, whole base copied per step"
+            else:
+                note = f"{before / per_step:.1f}x faster, same voxels: {same}"
+            rows.append((name, per_step, note))
     width = max(len(r[0]) for r in rows)
     def shown(seconds: float) -> str:
         return f"{seconds * 1000:8.2f} ms" if seconds < 1 else f"{seconds:8.2f} s "

@@ -82,6 +82,23 @@ def test_occupancy_at_is_the_volume_the_controller_reads(doors):
     assert 0 < int(occupancy.sum()) < occupancy.numel()
 
 
+def test_steps_reuse_volumes_without_leaking_marks_or_changing_held_ones(doors):
+    # a step restores only the boxes a pooled volume's previous use marked: a run of steps must
+    # give the voxels of a scene that never reused one, and must leave volumes the caller holds alone
+    held = doors.occupancy_at(1.9)
+    kept = held.solid.clone()
+    buffers = set()
+    for t in (0.0, 0.7, 3.1, 5.9, 2.2, 7.4, 0.7, 11.3, 6.05, 4.4, 9.9, 1.2):
+        stepped = doors.occupancy_at(t)
+        fresh = DynamicScene(doors.base, doors.grid, doors.parts)  # its first step: a fresh copy of the base
+        assert torch.equal(stepped.solid, fresh.occupancy_at(t).solid), t
+        buffers.add(stepped.solid.data_ptr())
+        del stepped
+    assert torch.equal(held.solid, kept)
+    assert len(buffers) <= 6  # volumes are reused once nobody holds them: memory stays bounded
+    assert doors.occupancy_at(4.4) is doors.occupancy_at(4.4)  # the recent times cost nothing
+
+
 def test_saved_dynamic_scene_loads_without_the_sources(tmp_path, doors):
     path = doors.save(tmp_path / "doors.npz")
     with np.load(path, allow_pickle=False) as data:  # readable without unpickling
@@ -188,6 +205,9 @@ def _members(path):
     # 8 MB of zeros compress to a few kB: refused from the zip's sizes, never decompressed
     (lambda d: d.update(part0_bits=np.zeros(8 << 20, dtype=np.uint8)), r"part0_bits\.npy unpacks to"),
     (lambda d: d.update(parts=np.int64(10**9)), "moving parts"),
+    # a step restores only the parts' posed boxes: samples far outside a part's box are refused
+    (lambda d: d.update(part1_samples=d["part1_samples"] + np.float32(40.0)), "part 'door1' has surface samples "
+                                                                                 "outside its box"),
 ])
 def test_saved_dynamic_scene_members_are_bounded_before_decompressing(tmp_path, doors, damage, message):
     members = _members(doors.save(tmp_path / "doors.npz"))

@@ -19,6 +19,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +29,7 @@ import torch
 
 from mob_builder.canonical.volumes import SceneVolumes, grid_coordinates
 from mob_builder.grid import VoxelGrid
-from mob_builder.rotations import axis_angle_to_quat, quat_slerp, quat_to_matrix
+from mob_builder.rotations import quat_slerp, quat_to_matrix
 from mob_builder.scene.base import SCENE_FORMAT, Scene, SceneError
 
 #: Largest spacing (voxels of the scene unit) of a moving part's surface samples.
@@ -41,6 +43,10 @@ MIN_DEG_PER_S = 1e-6
 MAX_DEG_PER_S = 3600.0
 #: Most moving parts a saved dynamic scene may have.
 MAX_SAVED_PARTS = 256
+#: A dynamic scene keeps the volumes of its latest this many distinct times (per device), at most
+#: RECENT_BYTES of them (at least one).
+RECENT_TIMES = 4
+RECENT_BYTES = 256 * 2 ** 20
 
 
 # --- motions ------------------------------------------------------------------------------------
@@ -127,8 +133,13 @@ class Rotate(Motion):
                    speed, _number(spec.get("phase_deg", 0), where))
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        # Rodrigues, R = cos I + sin [a]x + (1 - cos) a a^T: called for every part at every step
         angle = math.radians(self.phase_deg + self.deg_per_s * t)
-        rotation = quat_to_matrix(axis_angle_to_quat(self.axis * angle))
+        cos, sin = math.cos(angle), math.sin(angle)
+        (x, y, z), c = self.axis.tolist(), 1.0 - cos
+        rotation = np.array([[cos + c * x * x, c * x * y - sin * z, c * x * z + sin * y],
+                             [c * x * y + sin * z, cos + c * y * y, c * y * z - sin * x],
+                             [c * x * z - sin * y, c * y * z + sin * x, cos + c * z * z]])
         return rotation, self.center - rotation @ self.center
 
     def to_dict(self) -> dict:
@@ -256,6 +267,11 @@ class MovingPart:
     samples: np.ndarray
     motion: Motion
 
+    def __post_init__(self) -> None:
+        # the rest grid's box as centre and half extents (m): posed per step as |R| half about R centre
+        lo, hi = np.asarray(self.grid.origin, dtype=np.float64), np.asarray(self.grid.upper, dtype=np.float64)
+        self.grid_centre, self.grid_half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+
     @classmethod
     def from_mesh(cls, name: str, mesh, motion: Motion, unit: float) -> MovingPart:
         from mob_builder.scene.mesh import clean_mesh
@@ -295,8 +311,43 @@ class MovingPart:
 # --- the scene ----------------------------------------------------------------------------------
 
 
+def _storage_uses(tensor: torch.Tensor) -> int:
+    """How many tensors share ``tensor``'s storage (views included); -1 when torch cannot say
+    (then a pooled volume is never reused)."""
+    count = getattr(torch._C, "_storage_Use_Count", None)
+    return -1 if count is None else int(count(tensor.untyped_storage()._cdata))
+
+
+def _sample_groups(parts: list[MovingPart], device) -> list[tuple[list[int], torch.Tensor]]:
+    """The parts' surface samples as batches ``(part indices, [G, 3, S] float32)`` posed together.
+
+    One batch of all parts when padding each to the most samples (with copies of its own first
+    sample, which mark a voxel it marks anyway) costs at most a quarter more work; else one
+    batch per part. Parts without samples are left out."""
+    counts = [len(p.samples) for p in parts]
+    members = [n for n, c in enumerate(counts) if c > 0]
+    if not members:
+        return []
+    most = max(counts)
+    batches = [members] if most * len(members) <= 1.25 * sum(counts) else [[n] for n in members]
+    groups = []
+    for batch in batches:
+        size = max(counts[n] for n in batch)
+        stacked = np.stack([np.concatenate([parts[n].samples, np.repeat(parts[n].samples[:1], size - counts[n], 0)]).T
+                            for n in batch]).astype(np.float32)
+        groups.append((batch, torch.as_tensor(stacked, device=device)))
+    return groups
+
+
 class DynamicScene(Scene):
-    """Static volume ``base [X, Y, Z]`` bool on ``grid`` plus moving parts, re-sampled per call."""
+    """Static volume ``base [X, Y, Z]`` bool on ``grid`` plus moving parts, re-sampled per call.
+
+    A step touches only the parts' posed boxes: the volume it returns is a pooled copy of the
+    padded base in which the boxes the previous use of that copy marked are first restored from
+    the base (a copy is reused only once nothing outside this scene holds it: its storage has no
+    other user). The volumes of the latest :data:`RECENT_TIMES` distinct times are kept, so the
+    rollout's second call at a step's time (its penetration count) costs nothing.
+    """
 
     dynamic = True
 
@@ -308,99 +359,173 @@ class DynamicScene(Scene):
             if abs(part.grid.unit * INSIDE_REFINE - grid.unit) > 1e-9 * grid.unit:
                 raise SceneError(f"scene {name}: part {part.name!r} was voxelized at {part.grid.unit} m, "
                                  f"not {grid.unit / INSIDE_REFINE} m")
-        # flat sample indices are formed in float32 when exact (below 2**24 padded voxels)
-        self._index_dtype = torch.float32 if int(np.prod(np.asarray(grid.shape) + 2)) < 2 ** 24 else torch.float64
+            # a step restores only the parts' posed boxes: a sample must lie in its part's box
+            lo, hi = np.asarray(part.grid.origin), part.grid.upper
+            if len(part.samples) and ((part.samples < lo - part.grid.unit).any()
+                                      or (part.samples > hi + part.grid.unit).any()):
+                raise SceneError(f"scene {name}: part {part.name!r} has surface samples outside its box "
+                                 f"{lo.tolist()} - {hi.tolist()} m")
+        # flat indices are formed in float32 when exact (below 2**24 padded voxels)
+        self._exact32 = int(np.prod(np.asarray(grid.shape) + 2)) < 2 ** 24
         self.base, self.grid, self.parts, self.name, self.unit = base, grid, parts, name, grid.unit
         self._device: dict[str, dict] = {}
+        self._lock = threading.Lock()
 
     def _on(self, device) -> dict:
-        key = str(device or "cpu")
+        key = str(torch.device(device or "cpu"))
         state = self._device.get(key)
         if state is None:
             dev = torch.device(key)
+            shape = self.grid.shape
             padded = np.pad(self.base, 1, constant_values=True)  # the solid border the lookups expect
+            recent = max(1, min(RECENT_TIMES, RECENT_BYTES // padded.size))
+            inside = [np.pad(p.inside, 1) for p in self.parts]  # a free border: lookups clamp onto it, unmasked
             state = self._device[key] = {
                 "device": dev,
                 "padded": torch.as_tensor(padded, device=dev),
-                # a free border around each part's rest volume: lookups clamp onto it, unmasked
-                "inside": [torch.as_tensor(np.pad(p.inside, 1), device=dev) for p in self.parts],
-                "samples": [torch.as_tensor(np.ascontiguousarray(p.samples.T), device=dev) for p in self.parts],
-                "shapes": torch.tensor([self.grid.shape], dtype=torch.int64, device=dev),
+                "inside": [torch.as_tensor(v, device=dev) for v in inside],
+                # the same split by layer phase (rest layers INSIDE_REFINE apart), for turns about z
+                "layers": [[torch.as_tensor(np.ascontiguousarray(v[:, :, r::INSIDE_REFINE]), device=dev)
+                            for r in range(INSIDE_REFINE)] for v in inside],
+                "groups": _sample_groups(self.parts, dev),
+                # padded voxel index -> flat index
+                "weights": torch.tensor([[(shape[1] + 2) * (shape[2] + 2), shape[2] + 2, 1]],
+                                        dtype=torch.float32 if self._exact32 else torch.float64, device=dev),
+                "ranges": [torch.arange(n, dtype=torch.float32, device=dev) for n in shape],
+                "host_ranges": [np.arange(n, dtype=np.float64) for n in shape],
+                "shapes": torch.tensor([shape], dtype=torch.int64, device=dev),
                 "origins": torch.tensor([self.grid.origin], dtype=torch.float64, device=dev),
                 "units": torch.tensor([self.grid.unit], dtype=torch.float64, device=dev),
                 "starts": torch.zeros(1, dtype=torch.int64, device=dev),
+                "pool": [],  # [padded copy, its storage's use count when only the pool holds it, dirty boxes]
+                "recent": OrderedDict(),  # t -> SceneVolumes, latest last
+                "recent_size": recent,
             }
         return state
 
-    def _solid(self, t: float, device) -> tuple[torch.Tensor, dict]:
-        """Padded dense ``[X + 2, Y + 2, Z + 2]`` bool at ``t`` (border solid)."""
-        state = self._on(device)
-        out = state["padded"].clone()
-        for part, inside, samples in zip(self.parts, state["inside"], state["samples"]):
-            rotation, offset = part.motion.pose(float(t))
-            self._mark_part(out, part, inside, samples, rotation, offset, state["device"])
-        return out, state
+    def _buffer(self, state: dict) -> list:
+        """A pooled padded copy of the base nobody else holds, its dirty boxes restored."""
+        for entry in state["pool"]:
+            buffer, own, dirty = entry
+            if own > 0 and _storage_uses(buffer) == own:
+                for box in dirty:
+                    buffer[box] = state["padded"][box]
+                dirty.clear()
+                return entry
+        buffer = state["padded"].clone()
+        entry = [buffer, _storage_uses(buffer), []]
+        if len(state["pool"]) < state["recent_size"] + 2:  # the recent volumes and two in flight
+            state["pool"].append(entry)
+        return entry
 
-    def _mark_part(self, padded: torch.Tensor, part: MovingPart, inside: torch.Tensor, samples: torch.Tensor,
-                   rotation: np.ndarray, offset: np.ndarray, device) -> None:
-        grid, unit = self.grid, self.grid.unit
-        origin = np.asarray(grid.origin)
-        shape = np.asarray(grid.shape)
-        # surface: samples posed into the world voxels they fall in
-        # posed by components (a [S, 3] @ [3, 3] matmul is slow on CPU for so thin a matrix)
-        scale = 1.0 / unit
-        shift = (offset - origin) * scale
-        # an index outside the grid is clamped onto the padded volume's border, solid anyway:
-        # no mask and no compaction per step. The flat index is formed in floating point (exact:
-        # see __init__) and converted once.
-        ix, iy, iz = (torch.floor(samples[0] * float(rotation[k, 0] * scale) + samples[1] * float(rotation[k, 1] * scale)
-                                  + samples[2] * float(rotation[k, 2] * scale) + float(shift[k] + 1.0))
-                      .clamp_(0, int(shape[k]) + 1).to(self._index_dtype) for k in range(3))
-        flat = (ix.mul_(float(shape[1] + 2)).add_(iy)).mul_(float(shape[2] + 2)).add_(iz)
-        padded.view(-1)[flat.to(torch.int64)] = True
-        # inside: world centres of the posed box looked up in the rest frame
-        lo, hi = np.asarray(part.grid.origin), part.grid.upper
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        posed = corners @ rotation.T + offset
-        first = np.clip(np.floor((posed.min(0) - origin) / unit).astype(np.int64), 0, shape)
-        last = np.clip(np.ceil((posed.max(0) - origin) / unit).astype(np.int64), 0, shape)
-        if (last <= first).any():
+    def _solid(self, t: float, state: dict) -> torch.Tensor:
+        """Padded dense ``[X + 2, Y + 2, Z + 2]`` bool at ``t`` (border solid), from the pool."""
+        padded, _, dirty = self._buffer(state)
+        unit, origin, shape = self.grid.unit, np.asarray(self.grid.origin), np.asarray(self.grid.shape)
+        poses, boxes = [], []
+        for part in self.parts:
+            rotation, offset = part.motion.pose(t)
+            # the posed box of the part's rest grid in world voxels [below, above), not clipped
+            centre, half = rotation @ part.grid_centre + offset, np.abs(rotation) @ part.grid_half
+            boxes.append((np.floor((centre - half - origin) / unit).astype(np.int64),
+                          np.ceil((centre + half - origin) / unit).astype(np.int64)))
+            poses.append((rotation, offset))
+        for members, samples in state["groups"]:
+            self._mark_samples(padded, samples, [poses[n] for n in members],
+                               any((boxes[n][0] < 0).any() or (boxes[n][1] > shape).any() for n in members), state)
+        for n, ((rotation, offset), (below, above)) in enumerate(zip(poses, boxes)):
+            first, last = np.clip(below, 0, shape), np.clip(above, 0, shape)
+            if (last <= first).any():
+                continue  # wholly outside the grid: its samples all fell onto the solid border
+            dirty.append(tuple(slice(int(a), int(b) + 2) for a, b in zip(first, last)))  # a voxel more each side
+            self._mark_inside(padded, n, state, rotation, offset, first, last)
+        return padded
+
+    def _mark_samples(self, padded: torch.Tensor, samples: torch.Tensor, poses: list, clamp: bool,
+                      state: dict) -> None:
+        """Surface samples ``[G, 3, S]`` (rest frame, m) of ``G`` parts posed by ``poses`` into the
+        padded voxels they fall in, floor(R x / u + (offset - o) / u + 1): one batched [3, 3] x [3, S]
+        product. Outside the grid they are clamped onto the solid border (no mask, no compaction),
+        needed only when a posed box leaves the grid (``clamp``)."""
+        unit, origin, shape = self.grid.unit, np.asarray(self.grid.origin), self.grid.shape
+        affine = np.stack([np.concatenate([rotation / unit, ((offset - origin) / unit + 1.0)[:, None]], axis=1)
+                           for rotation, offset in poses]).astype(np.float32)
+        affine = torch.from_numpy(affine).to(state["device"])
+        voxel = torch.baddbmm(affine[:, :, 3:], affine[:, :, :3], samples).floor_()
+        if clamp:
+            for a in range(3):
+                voxel[:, a].clamp_(0, int(shape[a]) + 1)
+        flat = state["weights"] @ (voxel if self._exact32 else voxel.double())  # [G, 1, S], exact
+        padded.view(-1).index_fill_(0, flat.view(-1).to(torch.int64), True)
+
+    def _mark_inside(self, padded: torch.Tensor, n: int, state: dict, rotation: np.ndarray, offset: np.ndarray,
+                     first: np.ndarray, last: np.ndarray) -> None:
+        """Mark the world voxels ``[first, last)`` whose centre c = o + (ijk + 1/2) u lies inside part
+        ``n`` posed by ``x -> rotation x + offset``: rest padded index floor((R^T (c - offset) - o_rest)
+        / fine + 1), looked up in the part's rest volume (whose border is free)."""
+        part = self.parts[n]
+        unit, fine = self.grid.unit, part.grid.unit
+        lo = np.asarray(part.grid.origin)
+        centre = np.asarray(self.grid.origin) + 0.5 * unit - offset
+        rt = rotation.T
+        device = state["device"]
+        (x0, y0, z0), (x1, y1, z1) = first.tolist(), last.tolist()
+        if abs(rotation[2, 2] - 1.0) < 1e-9:  # about z: a 2-D map of columns (on the host) and a run of layers
+            layers = state["layers"][n]
+            la, lb = layers[0].shape[:2]
+            # z: with fine = u / INSIDE_REFINE, layer k of the box is rest layer INSIDE_REFINE k + m: a
+            # contiguous run of the rest layers of one phase; box layers falling outside are free
+            m = math.floor((centre[2] - lo[2]) / fine + 1.0)
+            phase, skip = m % INSIDE_REFINE, m // INSIDE_REFINE
+            count = layers[phase].shape[2]
+            k0, k1 = max(z0, -skip), min(z1, count - skip)
+            if k1 <= k0:
+                return
+            g = rt[:2, :2] * (unit / fine)
+            h = (rt[:2, :2] @ centre[:2] - lo[:2]) / fine + 1.0
+            i, j = state["host_ranges"][0][x0:x1], state["host_ranges"][1][y0:y1]
+            index = g[:, 0, None, None] * i[None, :, None] + (g[:, 1, None, None] * j[None, None, :] + h[:, None, None])
+            np.clip(np.floor(index, out=index), 0, [[[la - 1]], [[lb - 1]]], out=index)
+            column = torch.from_numpy((index[0] * lb + index[1]).astype(np.int64).reshape(-1)).to(device)
+            rows = layers[phase].view(la * lb, count).index_select(0, column)
+            padded[1 + x0:1 + x1, 1 + y0:1 + y1, 1 + k0:1 + k1] |= rows.view(x1 - x0, y1 - y0, count)[
+                :, :, k0 + skip:k1 + skip]
             return
-        axes = [torch.arange(int(first[a]), int(last[a]), device=device, dtype=torch.float32) for a in range(3)]
-        fine = part.grid.unit
-        local_origin = torch.as_tensor(np.asarray(part.grid.origin), dtype=torch.float32, device=device)
-        rt = torch.as_tensor(rotation.T, dtype=torch.float32, device=device)
-        # centre c = origin + (i + 0.5) unit; rest point = R^T (c - p); local index = floor((x - o_l) / fine)
-        base = torch.as_tensor(origin - offset, dtype=torch.float32, device=device)
-        ci = [base[a] + (axes[a] + 0.5) * unit for a in range(3)]
-        lshape = inside.shape  # padded by one free voxel: rest index i is padded index i + 1
-        if abs(rotation[2, 2] - 1.0) < 1e-9:  # rotation about z: one 2-D map per column, one per layer
-            cx, cy = torch.meshgrid(ci[0], ci[1], indexing="ij")
-            lx = torch.floor((rt[0, 0] * cx + rt[0, 1] * cy - local_origin[0]) / fine + 1).clamp_(0, lshape[0] - 1)
-            ly = torch.floor((rt[1, 0] * cx + rt[1, 1] * cy - local_origin[1]) / fine + 1).clamp_(0, lshape[1] - 1)
-            lz = torch.floor((ci[2] - local_origin[2]) / fine + 1).clamp_(0, lshape[2] - 1).to(torch.int64)
-            columns = inside.view(lshape[0] * lshape[1], lshape[2])
-            picked = columns[(lx * lshape[1] + ly).to(torch.int64).reshape(-1)]
-            hit = picked[:, lz].view(*lx.shape, -1)
-        else:
-            cx, cy, cz = torch.meshgrid(ci[0], ci[1], ci[2], indexing="ij")
-            rest = [rt[k, 0] * cx + rt[k, 1] * cy + rt[k, 2] * cz for k in range(3)]
-            li = [torch.floor((rest[k] - local_origin[k]) / fine + 1).clamp_(0, lshape[k] - 1).to(torch.int64)
-                  for k in range(3)]
-            hit = inside[li[0], li[1], li[2]]
-        box = padded[1 + int(first[0]):1 + int(last[0]), 1 + int(first[1]):1 + int(last[1]),
-                     1 + int(first[2]):1 + int(last[2])]
-        box |= hit
+        inside = state["inside"][n]
+        la, lb, lc = inside.shape
+        exact = la * lb * lc < 2 ** 24
+        g = rt * (unit / fine)
+        h = (rt @ centre - lo) / fine + 1.0
+        i, j, k = (state["ranges"][a][int(first[a]):int(last[a])] for a in range(3))
+        index = None
+        for a, size, stride in ((0, la, lb * lc), (1, lb, lc), (2, lc, 1)):
+            axis = ((i * float(g[a, 0]))[:, None, None] + (j * float(g[a, 1]))[None, :, None]
+                    + (k * float(g[a, 2]) + float(h[a]))).floor_().clamp_(0, size - 1)
+            axis = axis.mul_(stride) if exact else axis.to(torch.int64).mul_(stride)
+            index = axis if index is None else index.add_(axis)
+        padded[1 + x0:1 + x1, 1 + y0:1 + y1, 1 + z0:1 + z1] |= inside.view(-1)[index.to(torch.int64)]
 
     def occupancy_at(self, t: float = 0.0, device=None) -> SceneVolumes:
-        solid, state = self._solid(t, device)
-        # built in the padded dense form the lookups read: no packing and unpacking per step
-        return SceneVolumes._padded(solid.view(-1), state["starts"], state["shapes"], state["origins"],
-                                    state["units"])
+        t = float(t)
+        with self._lock:  # the pool and the recent volumes are shared by every caller
+            state = self._on(device)
+            recent = state["recent"]
+            volumes = recent.get(t)
+            if volumes is not None:
+                recent.move_to_end(t)
+                return volumes
+            solid = self._solid(t, state)
+            # built in the padded dense form the lookups read: no packing and unpacking per step
+            volumes = recent[t] = SceneVolumes._padded(solid.view(-1), state["starts"], state["shapes"],
+                                                       state["origins"], state["units"])
+            while len(recent) > state["recent_size"]:
+                recent.popitem(last=False)
+            return volumes
 
     def grid_at(self, t: float = 0.0) -> tuple[np.ndarray, VoxelGrid]:
-        solid, _ = self._solid(t, "cpu")
-        return solid[1:-1, 1:-1, 1:-1].numpy().copy(), self.grid
+        with self._lock:
+            solid = self._solid(float(t), self._on("cpu"))
+            return solid[1:-1, 1:-1, 1:-1].numpy().copy(), self.grid
 
     def save(self, path: str | os.PathLike) -> Path:
         path = Path(path)
@@ -466,4 +591,7 @@ def read_dynamic(path: Path, base: np.ndarray, grid: VoxelGrid, name: str, max_v
         inside = np.unpackbits(bits, count=count).astype(bool).reshape(shape)
         part_grid = VoxelGrid(tuple(origin), grid.unit / INSIDE_REFINE, shape)
         parts.append(MovingPart(str(fields[f"part{n}_name"]), inside, part_grid, samples, motion))
-    return DynamicScene(base, grid, parts, name=name)
+    try:
+        return DynamicScene(base, grid, parts, name=name)
+    except SceneError as exc:
+        raise SceneError(f"{path}: {exc}") from None
