@@ -19,9 +19,11 @@ THIN = {"flower": 24, "office_chair": 24}
 
 
 def reference_occupancy(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, density: int = 12) -> np.ndarray:
-    """Written apart from the code under test: per connected part, libigl's exact winding number at
-    every voxel centre of the part's box (|w| >= 1/2), plus the voxels holding surface samples
-    at most ``1 / density`` of a voxel apart on every triangle."""
+    """Written apart from the code under test: per connected part, libigl's fast (Barnes-Hut)
+    winding number at every voxel centre of the part's box (|w| >= 1/2; the code under test takes
+    exact ray crossings or libigl's exact sum), plus the voxels holding surface samples at most
+    ``1 / density`` of a voxel apart on every triangle (sampled 256 triangles at a time, so the
+    lattice stays in cache)."""
     import igl
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -43,13 +45,14 @@ def reference_occupancy(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid
         lo = np.clip(np.floor((corners.min(0) - origin) / grid.unit).astype(int) - 3, 0, None)
         hi = np.ceil((corners.max(0) - origin) / grid.unit).astype(int) + 3
         box = centres[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        winding = igl.winding_number(points, own, box.reshape(-1, 3))
+        winding = igl.fast_winding_number(points, own.astype(np.int64), box.reshape(-1, 3).astype(np.float64))
         out[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] |= (np.abs(winding) >= 0.5).reshape(box.shape[:3])
     triangles = points[faces]
-    samples = surface_samples(triangles, grid.unit / density)
-    index = np.floor((samples - origin) / grid.unit).astype(int)
-    index = index[((index >= 0) & (index < grid.shape)).all(1)]
-    out[tuple(index.T)] = True
+    for start in range(0, len(triangles), 256):
+        samples = surface_samples(triangles[start:start + 256], grid.unit / density)
+        index = np.floor((samples - origin) / grid.unit).astype(int)
+        index = index[((index >= 0) & (index < grid.shape)).all(1)]
+        out[tuple(index.T)] = True
     return out
 
 
@@ -103,7 +106,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 @pytest.mark.shared
 @pytest.mark.parametrize("name, up, unit", [(p.stem.split("_")[0], "z", 0.04) for p in SAMP]
-                         + [(part, "y", 0.06) for part in TRUMANS_PARTS])
+                         + [(part, "y", 0.04) for part in TRUMANS_PARTS])
 def test_occupancy_matches_winding_number_reference(shared, name, up, unit):
     folder = shared / "data/scenes" / ("samp" if up == "z" else "trumans_room")
     path = next(folder.glob(f"{name}*.obj")) if up == "z" else folder / f"{name}.glb"
