@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -203,3 +204,45 @@ def test_grid_over_the_voxel_budget_is_refused_before_allocating():
     v, f = box([0.0, 0.0, 0.0], [100.0, 100.0, 3.0])
     with pytest.raises(SceneError, match=r"hall: a .* m scene at 0.01 m is .* voxels \(limit 1,000,000\)"):
         mesh_scene(SceneMesh(v, f, "hall"), 0.01, max_voxels=1_000_000)
+
+
+def cubes_sharing_an_edge(tmp_path, flip_positive: bool = False) -> Path:
+    """Two closed 0.4 m cubes touching along the edge x = y = 0.4 (used by four faces once the
+    vertices merge), written as an OBJ; ``flip_positive``: the faces facing +x, +y or +z reversed,
+    so that each cube's faces disagree and cancel (winding number ~0 inside)."""
+    va, fa = box([0.0, 0.0, 0.0], [0.4, 0.4, 0.4])
+    vb, fb = box([0.4, 0.4, 0.0], [0.8, 0.8, 0.4])
+    vertices, faces = np.concatenate([va, vb]), np.concatenate([fa, fb + len(va)])
+    if flip_positive:
+        normal = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+        flip = (normal > 1e-9).any(1)
+        faces[flip] = faces[flip][:, ::-1]
+    path = tmp_path / ("bad_pair.obj" if flip_positive else "pair.obj")
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in vertices)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces))
+    return path
+
+
+def test_non_manifold_touching_parts_warn_once_and_fill(tmp_path, caplog):
+    path = cubes_sharing_an_edge(tmp_path)
+    with caplog.at_level(logging.WARNING, logger="mob_builder.scene.mesh"):
+        mesh = clean_mesh(load_mesh(path), str(path))
+    lines = [r.getMessage() for r in caplog.records if r.name == "mob_builder.scene.mesh"]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(str(path)) and "1 non-manifold edges" in lines[0] and "filled by the winding number" in lines[0]
+    grid = VoxelGrid((-0.113, -0.121, -0.117), 0.04, (26, 26, 16))
+    volume = voxelize_mesh(mesh, grid)
+    c = grid.centres()
+    in_z = (c[..., 2] > 0) & (c[..., 2] < 0.4)
+    inside = in_z & ((((c[..., :2] > 0) & (c[..., :2] < 0.4)).all(-1)) | (((c[..., :2] > 0.4) & (c[..., :2] < 0.8)).all(-1)))
+    assert volume[inside].all()  # both cubes filled
+    away = in_z & (c[..., 0] > 0.5) & (c[..., 0] < 0.8) & (c[..., 1] > 0.04) & (c[..., 1] < 0.3)
+    assert away.sum() > 100 and not volume[away].any()  # the free corner beside the shared edge stays free
+
+
+def test_a_closed_part_whose_faces_cancel_is_refused(tmp_path):
+    path = cubes_sharing_an_edge(tmp_path, flip_positive=True)
+    with pytest.raises(SceneMeshError, match=r"1 non-manifold edges .* 12 inconsistently oriented edges.*"
+                                             r"fill would be arbitrary.*consistently oriented") as info:
+        clean_mesh(load_mesh(path), str(path))
+    assert str(info.value).startswith(str(path))

@@ -13,6 +13,7 @@ in absolute value per part means (:mod:`mob_builder.scene.winding`).
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,8 @@ import numpy as np
 from mob_builder.rotations import Y_UP_TO_Z_UP
 from mob_builder.scene.base import SceneError
 
+log = logging.getLogger(__name__)
+
 #: Length of one file unit in metres.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 #: Up axes a file may use; ``y`` is turned to the z-up world by +90 degrees about x.
@@ -30,6 +33,13 @@ UP_AXES = ("z", "y")
 MAX_EXTENT_M = 1000.0
 #: Largest mesh read (faces), so that a hostile file cannot exhaust memory downstream.
 MAX_FACES = 20_000_000
+#: Faces probed per closed part with non-manifold or inconsistent edges (its largest; :func:`check_manifold`).
+PROBE_FACES = 256
+#: Largest share of a mesh's surface area that arbitrary parts may hold (:func:`check_manifold`):
+#: beyond it little of the mesh would fill reliably. (SAMP's straight chair: its seat, 50 %.)
+MAX_ARBITRARY = 0.75
+#: How near an integer (0 outside, 1 inside) a clean winding number is beside a face.
+NEAR_INTEGER = 0.1
 #: Suffixes read as meshes (trimesh's loaders).
 MESH_SUFFIXES = (".obj", ".glb", ".gltf", ".ply", ".stl", ".off")
 
@@ -187,4 +197,85 @@ def clean_mesh(mesh: SceneMesh, where: str = "") -> SceneMesh:
     notes = {"merged_vertices": int(len(mesh.vertices) - n), "dropped_faces": int(len(mesh.faces) - len(faces_kept)),
              "parts": int(count), "inside_out_parts": int(inverted.sum()),
              "open_edges": int((edge_uses == 1).sum()), "non_manifold_edges": int((edge_uses > 2).sum())}
+    notes.update(check_manifold(vertices, faces_kept, part, count, where))
     return SceneMesh(vertices, faces_kept, mesh.name, part, notes)
+
+
+def check_manifold(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, count: int, where: str) -> dict:
+    """Refuse or report edges that are not shared by two consistently oriented faces.
+
+    The rule, per connected part of the cleaned, outward-turned mesh (``count`` parts):
+
+    * an edge is **non-manifold** when more than two faces use it, **inconsistent** when two
+      faces use it in the same direction (their orientations disagree), **open** when one does;
+    * a part with non-manifold or inconsistent edges but no open edge encloses volume, so its
+      generalized winding number should be an integer off its surface (0 outside, 1 inside, as
+      for any closed consistently oriented surface, touching ones included). It is probed just
+      in front of and just behind the centroids of its :data:`PROBE_FACES` largest faces (1e-4
+      of the part's diagonal away); a face bounds a solid cleanly when both probes lie within
+      :data:`NEAR_INTEGER` of an integer. A part where less than half of the probed area does
+      is **arbitrary**: faces that disagree cancel, and its fill may be hollow or partial;
+    * when arbitrary parts hold more than :data:`MAX_ARBITRARY` of the mesh's surface area, the
+      mesh is refused (:class:`SceneMeshError` naming ``where``, the edge counts and what to do);
+    * otherwise ONE warning line naming ``where``, the counts and the arbitrary parts is logged
+      and the mesh is filled by the winding number as usual (open parts, whatever their holes,
+      and double-sided or inside-out ones included).
+
+    Returns the notes ``inconsistent_edges``, ``arbitrary_parts`` and ``manifold_warning`` (the
+    line, or "").
+    """
+    import igl
+
+    directed = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    owner = np.tile(part, 3)
+    key = np.sort(directed, axis=1)
+    _, first, inverse, uses = np.unique(key, axis=0, return_index=True, return_inverse=True, return_counts=True)
+    forward = np.bincount(inverse.reshape(-1), weights=(directed[:, 0] < directed[:, 1]), minlength=len(uses))
+    edge_part = owner[first]  # faces sharing an edge share a part (parts are connected through vertices)
+    non_manifold = np.bincount(edge_part, weights=uses > 2, minlength=count).astype(np.int64)
+    inconsistent = np.bincount(edge_part, weights=(uses == 2) & (forward != 1), minlength=count).astype(np.int64)
+    open_edges = np.bincount(edge_part, weights=uses == 1, minlength=count).astype(np.int64)
+    suspect = (non_manifold > 0) | (inconsistent > 0)
+    notes = {"inconsistent_edges": int(inconsistent.sum()), "arbitrary_parts": 0, "manifold_warning": ""}
+    if not suspect.any():
+        return notes
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    cross = np.cross(b - a, c - a)
+    area = np.linalg.norm(cross, axis=1)
+    arbitrary, arbitrary_area = [], 0.0
+    for p in np.nonzero(suspect & (open_edges == 0))[0]:
+        rows = np.nonzero(part == p)[0]
+        used, local = np.unique(faces[rows], return_inverse=True)
+        local = local.reshape(-1, 3).astype(np.int64)
+        points = vertices[used]
+        probed = rows[np.argsort(-area[rows], kind="stable")[:PROBE_FACES]]
+        normal = cross[probed] / area[probed, None]
+        centre = (a[probed] + b[probed] + c[probed]) / 3.0
+        step = 1e-4 * float(np.linalg.norm(points.max(0) - points.min(0)))
+        probes = np.concatenate([centre + step * normal, centre - step * normal])
+        winding = (igl.winding_number if len(rows) <= 20_000 else igl.fast_winding_number)(points, local, probes)
+        clean = (np.abs(winding - np.round(winding)) <= NEAR_INTEGER).reshape(2, -1).all(0)
+        if area[probed][clean].sum() < 0.5 * area[probed].sum():
+            arbitrary.append(int(p))
+            arbitrary_area += float(area[rows].sum())
+    what = []
+    if non_manifold.sum():
+        what.append(f"{int(non_manifold.sum()):,} non-manifold edges (used by more than two faces)")
+    if inconsistent.sum():
+        what.append(f"{int(inconsistent.sum()):,} inconsistently oriented edges (two faces using them the same way)")
+    what = " and ".join(what)
+    share = arbitrary_area / float(area.sum())
+    notes["arbitrary_parts"] = len(arbitrary)
+    if share > MAX_ARBITRARY:
+        raise SceneMeshError(
+            f"{where}: {what}; {len(arbitrary)} closed part(s) holding {share:.0%} of the surface have a winding "
+            f"number far from an integer beside most of their faces (faces that disagree cancel), so their fill "
+            f"would be arbitrary (more than {MAX_ARBITRARY:.0%} refused). Make every edge shared by two consistently "
+            f"oriented faces (e.g. trimesh.repair.fix_winding, or 'Merge by Distance' and 'Recalculate Outside' in "
+            f"Blender) and try again")
+    doubt = (f"; {len(arbitrary)} closed part(s) ({share:.0%} of the surface) have a winding number far from an "
+             f"integer and may fill partly" if arbitrary else "")
+    notes["manifold_warning"] = (f"{where}: {what} in {int(suspect.sum())} of {count} parts; filled by the winding "
+                                 f"number (|w| >= 1/2 per part){doubt}")
+    log.warning("%s", notes["manifold_warning"])
+    return notes
