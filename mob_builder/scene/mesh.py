@@ -191,12 +191,8 @@ def clean_mesh(mesh: SceneMesh, where: str = "") -> SceneMesh:
     inverted = volume < 0
     flip = inverted[part]
     faces_kept[flip] = faces_kept[flip][:, ::-1]
-    sorted_edges = np.sort(np.concatenate([faces_kept[:, [0, 1]], faces_kept[:, [1, 2]], faces_kept[:, [2, 0]]]),
-                           axis=1)
-    _, edge_uses = np.unique(sorted_edges, axis=0, return_counts=True)
     notes = {"merged_vertices": int(len(mesh.vertices) - n), "dropped_faces": int(len(mesh.faces) - len(faces_kept)),
-             "parts": int(count), "inside_out_parts": int(inverted.sum()),
-             "open_edges": int((edge_uses == 1).sum()), "non_manifold_edges": int((edge_uses > 2).sum())}
+             "parts": int(count), "inside_out_parts": int(inverted.sum())}
     notes.update(check_manifold(vertices, faces_kept, part, count, where))
     return SceneMesh(vertices, faces_kept, mesh.name, part, notes)
 
@@ -221,8 +217,8 @@ def check_manifold(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, co
       and the mesh is filled by the winding number as usual (open parts, whatever their holes,
       and double-sided or inside-out ones included).
 
-    Returns the notes ``inconsistent_edges``, ``arbitrary_parts`` and ``manifold_warning`` (the
-    line, or "").
+    Returns the notes ``open_edges``, ``non_manifold_edges``, ``inconsistent_edges``,
+    ``arbitrary_parts`` and ``manifold_warning`` (the line, or "").
     """
     import igl
 
@@ -236,7 +232,8 @@ def check_manifold(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, co
     inconsistent = np.bincount(edge_part, weights=(uses == 2) & (forward != 1), minlength=count).astype(np.int64)
     open_edges = np.bincount(edge_part, weights=uses == 1, minlength=count).astype(np.int64)
     suspect = (non_manifold > 0) | (inconsistent > 0)
-    notes = {"inconsistent_edges": int(inconsistent.sum()), "arbitrary_parts": 0, "manifold_warning": ""}
+    notes = {"open_edges": int(open_edges.sum()), "non_manifold_edges": int(non_manifold.sum()),
+             "inconsistent_edges": int(inconsistent.sum()), "arbitrary_parts": 0, "manifold_warning": ""}
     if not suspect.any():
         return notes
     a, b, c = (vertices[faces[:, k]] for k in range(3))
