@@ -14,7 +14,8 @@ app = typer.Typer(add_completion=False, pretty_exceptions_show_locals=False)
 EXIT_CODES = """Exit status:
   0   evaluated; OUT/metrics.json, OUT/table.md (and plots) written
   1   evaluation failed (a store that cannot be read, no test clips)
-  2   usage error, or a checkpoint that is refused (missing, not a
+  2   usage error (a --baseline without LABEL=, a label given twice),
+      or a checkpoint (model or baseline) that is refused (missing, not a
       checkpoint or weights file, pickled code, wrong feature layout,
       a zoo model whose sha256 does not match)"""
 
@@ -31,6 +32,8 @@ def evaluate(
     seed: Annotated[int, typer.Option(help="Seed of the controller's noise (batch b uses its own stream).")] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     methods: Annotated[str, typer.Option(help="Comma-separated rows: gt, model, straight-line.")] = "gt,model,straight-line",
+    baseline: Annotated[list[str] | None, typer.Option("--baseline", help="LABEL=CKPT or LABEL=ZOO_NAME: another checkpoint rolled out like the model (same clips and seeds), a row named LABEL (e.g. 'w/o FR=runs/nofr/checkpoints/step-0001000.pt'); repeat for several.")] = None,
+    ablations: Annotated[bool, typer.Option(help="With a zoo name as --checkpoint, add a row for each ablation the zoo registers for it (hoi-zoo show NAME lists them).")] = True,
     plots: Annotated[bool, typer.Option(help="Write success/corpus/path plots (needs matplotlib).")] = True,
     dynamic: Annotated[str | None, typer.Option(help="Also walk agents through a dynamic scene (preset or file, e.g. revolving-door): OUT/dynamic.json.")] = None,
     dynamic_agents: Annotated[int, typer.Option(help="Agents in the dynamic-scene run.")] = 4,
@@ -39,10 +42,11 @@ def evaluate(
 ) -> None:
     """Each clip: start pose from its first frame, goal (root, wrists, feet) from its last,
     SECONDS of generation in the clip's own scene; Suc, DT, Time, FS, PEN, ERP per clip and per
-    method in the paper's layout. Resumable: finished batches in OUT/batches are kept."""
+    method in the paper's layout (GT, baselines, w/o occupancy, the model, its ablations).
+    Resumable: finished batches of each row in OUT/batches are kept."""
     import torch
 
-    from hoi_controller.evaluate import METHODS, EvalError, markdown_table
+    from hoi_controller.evaluate import METHODS, EvalError, EvalUsageError, markdown_table, parse_baseline
     from hoi_controller.evaluate import evaluate as run
     from hoi_controller.policy import PolicyError
 
@@ -57,14 +61,21 @@ def evaluate(
     if batch_size < 1 or seconds <= 0:
         typer.secho("error: --batch-size and --seconds must be positive", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
+    try:
+        others = [parse_baseline(text) for text in baseline or []]
+    except EvalUsageError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         report = run(checkpoint, shards, out, split=split, clips=clips, batch_size=batch_size, seconds=seconds,
-                     seed=seed, device=device, methods=chosen, progress=progress, plots=plots, log=typer.echo)
+                     seed=seed, device=device, methods=chosen, progress=progress, plots=plots, log=typer.echo,
+                     baselines=others, ablations=ablations)
     except (PolicyError, EvalError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2 if isinstance(exc, PolicyError) or "--checkpoint" in str(exc) else 1) from None
+        usage = isinstance(exc, (PolicyError, EvalUsageError)) or "--checkpoint" in str(exc)
+        raise typer.Exit(2 if usage else 1) from None
     except MobError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(1) from None

@@ -13,10 +13,19 @@ Methods, each turned into 10 FPS world joints plus posed body vertices and score
   a batch at once, each in its own scene, the goal radius at the success radius;
 * ``straight-line``: ignores occupancy: replays a standing straight walk (the demo corpus's
   ``walk_straight``, posed once) along the line from the start root to the goal root, then
-  stands still. It reaches goals in the open and walks through whatever is in the way.
+  stands still. It reaches goals in the open and walks through whatever is in the way;
+* baselines (:class:`Baseline`, ``hoi-eval --baseline LABEL=CKPT``, and the zoo's registered
+  ablations of a zoo model, :func:`hoi_controller.zoo.ablations_of`): other checkpoints, each
+  rolled out exactly as the model (:func:`model_run`, same clips, batches and seeds), a row
+  named by its label.
 
-Batches are written to ``OUT/batches/`` as they finish; a rerun with the same arguments skips
-finished batches (resumable) and every batch seeds its own engine from ``(seed, batch)``
+Rows are in the paper's Table 1 order (:func:`row_order`): GT, the baselines, ``w/o
+occupancy``, the model, then ``w/o L_pen``, ``w/o L_field``, ``w/o FR``.
+
+Batches are written to ``OUT/batches/<settings>/<row>/`` as they finish, one folder per row (its
+label and checkpoint sha256 in the name's hash); a rerun with the same settings skips every
+row's finished batches (resumable: adding a baseline computes only its row; a row whose label
+or checkpoint changed starts afresh) and every batch seeds its engine from ``(seed, batch)``
 (deterministic for a seed, whatever was resumed). Output: ``metrics.json`` (per clip and
 aggregate, the stores' content hashes, the checkpoint's sha256), ``table.md`` in the paper's
 layout, and plots when matplotlib is installed.
@@ -28,6 +37,7 @@ import hashlib
 import json
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,10 +58,94 @@ STRIDE = int(round(TARGET_FPS / CONTROLLER_FPS))
 METHODS = ("gt", "model", "straight-line")
 METHOD_LABELS = {"gt": "GT", "model": "Ours ({name})", "straight-line": "Straight line (no occupancy)"}
 REPORT_FORMAT = 1
+#: Most baseline rows one evaluation takes (each loads a controller).
+MAX_BASELINES = 16
+#: Place of a row in the paper's Table 1 (rows not named here are baselines: rank 1.5, in the
+#: order given).
+ROW_RANK = {"gt": 0, "straight-line": 1, "w/o occupancy": 2, "model": 3, "w/o L_pen": 4, "w/o L_field": 5,
+            "w/o FR": 6}
 
 
 class EvalError(MobError):
     """An evaluation that cannot run (no test clips, unreadable store or checkpoint, bad out folder)."""
+
+
+class EvalUsageError(EvalError):
+    """Arguments that do not make an evaluation (a malformed or repeated ``--baseline``)."""
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A checkpoint evaluated as a row of its own: ``label`` names the row, ``source`` is a
+    checkpoint path or zoo name; ``ablation`` is set (the :data:`hoi_controller.zoo.ABLATIONS`
+    label) when the zoo registered it as an ablation of the evaluated model."""
+
+    label: str
+    source: str
+    ablation: str | None = None
+
+
+def parse_baseline(text: str) -> Baseline:
+    """``LABEL=CKPT`` or ``LABEL=ZOO_NAME`` as a :class:`Baseline`; :class:`EvalUsageError` naming
+    the value when there is no ``=``, an empty side, or a label that cannot name a table row."""
+    label, sep, source = text.partition("=")
+    label, source = label.strip(), source.strip()
+    if not sep or not label or not source:
+        raise EvalUsageError(f"--baseline {text!r}: expected LABEL=CKPT or LABEL=ZOO_NAME (e.g. 'w/o occupancy=run.pt')")
+    if label.lower() in {m.lower() for m in METHODS} | {"gt"}:
+        raise EvalUsageError(f"--baseline {text!r}: the label {label!r} is one of the built-in rows")
+    if len(label) > 64 or not label.isprintable() or "|" in label:
+        raise EvalUsageError(f"--baseline {text!r}: a label is at most 64 printable characters, without '|'")
+    return Baseline(label, source)
+
+
+def zoo_ablations(checkpoint: str | None) -> list[Baseline]:
+    """The registered ablations of zoo model ``checkpoint`` as baselines (none when it is a
+    path, or a name with no ablations)."""
+    from hoi_controller import zoo
+
+    if not checkpoint or not zoo.is_zoo_name(str(checkpoint)):
+        return []
+    return [Baseline(label, name, ablation=label) for label, name in zoo.ablations_of(str(checkpoint))]
+
+
+def row_order(rows) -> list[str]:
+    """``rows`` in the paper's Table 1 order (:data:`ROW_RANK`; other baselines as given)."""
+    return sorted(rows, key=lambda r: ROW_RANK.get(r, 1.5))
+
+
+def _load_baselines(baselines: list[Baseline], device) -> dict[str, object]:
+    """label -> policy of every baseline, all loaded before any clip is read; a checkpoint that
+    does not load is one :class:`~hoi_controller.policy.PolicyError` naming the label."""
+    from hoi_controller.policy import PolicyError, load_policy
+    from hoi_controller.zoo import ABLATIONS
+
+    labels = [b.label for b in baselines]
+    repeated = sorted({x for x in labels if labels.count(x) > 1})
+    if repeated:
+        raise EvalUsageError(f"--baseline label {repeated[0]!r} given more than once")
+    if len(baselines) > MAX_BASELINES:
+        raise EvalUsageError(f"{len(baselines)} baselines: at most {MAX_BASELINES} rows of checkpoints")
+    policies = {}
+    for b in baselines:
+        try:
+            policy = load_policy(b.source, device=device or "cpu")
+        except PolicyError as exc:
+            raise PolicyError(f"--baseline {b.label}={b.source}: {exc}") from None
+        if b.ablation is not None:  # the registry's config was checked; the weights' own must agree
+            section, key = ABLATIONS[b.ablation]
+            if getattr(getattr(policy.config, section), key) is not False:
+                raise PolicyError(f"zoo ablation {b.source} ({b.ablation!r}): its weights' config has "
+                                  f"{section}.{key} true: not that ablation")
+        policies[b.label] = policy
+    return policies
+
+
+def _row_folder(label: str, sha256: str | None) -> str:
+    """A row's batch folder name: readable slug plus the hash of label and checkpoint."""
+    slug = re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")[:32] or "row"
+    key = hashlib.sha256(json.dumps({"row": label, "checkpoint_sha256": sha256}).encode()).hexdigest()[:12]
+    return f"{slug}-{key}"
 
 
 @dataclass
@@ -286,8 +380,14 @@ def _json_values(metrics: dict[str, np.ndarray], n: int) -> list[dict]:
 def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = "test", clips: int | None = None,
              batch_size: int = 32, seconds: float = GENERATE_SECONDS, seed: int = 0, device=None,
              methods: tuple[str, ...] = METHODS, body_model: str = "mannequin", model_dir: str | None = None,
-             progress: bool = True, plots: bool = True, log=print) -> dict:
-    """Run the protocol and write ``out/metrics.json``, ``out/table.md`` (and plots); the report dict."""
+             progress: bool = True, plots: bool = True, log=print, baselines: list[Baseline] = (),
+             ablations: bool = True) -> dict:
+    """Run the protocol and write ``out/metrics.json``, ``out/table.md`` (and plots); the report dict.
+
+    ``baselines``: other checkpoints, each a row rolled out like the model; with ``ablations``
+    and a zoo name as ``checkpoint`` (model row on), the zoo's registered ablations of it are
+    added (:func:`zoo_ablations`; an explicit baseline of the same label takes its place). Every
+    checkpoint is loaded before any clip is read."""
     from tqdm import tqdm
 
     from mob_builder.body import load_body_model
@@ -297,11 +397,20 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
     methods = tuple(m for m in METHODS if m in methods)
     if "model" in methods and not checkpoint:
         raise EvalError("--checkpoint is needed to evaluate the model (or leave 'model' out of --methods)")
+    baselines = list(baselines)
+    if ablations and "model" in methods:
+        given = {b.label for b in baselines}
+        for b in zoo_ablations(checkpoint):
+            if b.label in given:
+                log(f"{b.label}: the --baseline given replaces the zoo's {b.source}")
+            else:
+                baselines.append(b)
     policy = None
     if "model" in methods:
         from hoi_controller.policy import load_policy
 
         policy = load_policy(checkpoint, device=device or "cpu")
+    others = _load_baselines(baselines, device)
     from mob_builder.store.reader import MobStore
 
     opened, store_records = [], []
@@ -315,45 +424,46 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
     if not selected:
         raise EvalError(f"no {split} clips of {CLIP_SECONDS:g} s in {', '.join(map(str, stores))}")
     body = load_body_model(body_model, model_dir)
-    settings = {"checkpoint_sha256": policy.sha256 if policy else None, "stores": store_records, "split": split,
-                "clips": len(selected), "batch_size": batch_size, "seconds": seconds, "seed": seed,
-                "methods": list(methods), "body_model": body_model}
+    # what every row shares; each row's own identity (label, checkpoint) names its folder below
+    settings = {"stores": store_records, "split": split, "clips": len(selected), "batch_size": batch_size,
+                "seconds": seconds, "seed": seed, "body_model": body_model, "batches": 2}
     key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    batches_dir = out / "batches" / key
-    batches_dir.mkdir(parents=True, exist_ok=True)
+    policies = {**({"model": policy} if policy else {}), **others}
+    rows_run = row_order([*methods, *others])
+    folders = {}
+    for row in rows_run:
+        folders[row] = out / "batches" / key / _row_folder(row, policies[row].sha256 if row in policies else None)
+        folders[row].mkdir(parents=True, exist_ok=True)
     walker = StraightLineWalker(body, seconds) if "straight-line" in methods else None
-    per_method: dict[str, list[dict]] = {m: [] for m in methods}
-    paths: dict[str, list] = {m: [] for m in methods}
+    per_method: dict[str, list[dict]] = {m: [] for m in rows_run}
+    paths: dict[str, list] = {m: [] for m in rows_run}
     count = math.ceil(len(selected) / batch_size)
-    bar = tqdm(total=count, desc="hoi-eval", unit="batch", disable=not progress)
+    bar = tqdm(total=count * len(rows_run), desc="hoi-eval", unit="batch", disable=not progress)
     for b in range(count):
         part = selected[b * batch_size:(b + 1) * batch_size]
-        done = batches_dir / f"batch-{b:05d}.json"
-        if done.exists():
-            saved = json.loads(done.read_text())
-        else:
-            saved = {}
-            for method in methods:
-                if method == "gt":
+        for row in rows_run:
+            done = folders[row] / f"batch-{b:05d}.json"
+            saved = _read_batch(done)
+            if saved is None:
+                if row == "gt":
                     run = ground_truth(part, body)
-                elif method == "model":
-                    run = model_run(policy, part, body, seconds, seed=seed * 100_003 + b, device=device)
-                else:
+                elif row == "straight-line":
                     run = walker.run(part)
-                saved[method] = {"clips": _json_values(score(run, part), len(part)),
-                                 "paths": [run.joints[n, : run.lengths[n], 0, :2].round(3).tolist()
-                                           for n in range(len(part))]}
-            tmp = done.with_name(done.name + ".tmp")
-            tmp.write_text(json.dumps(saved))
-            os.replace(tmp, done)  # a batch is done only once whole
-        for method in methods:
-            for clip, row in zip(part, saved[method]["clips"]):
-                per_method[method].append({"clip": clip.name, "corpus": clip.corpus, **row})
-            paths[method] += saved[method]["paths"]
-        bar.update(1)
+                else:  # the model and every baseline: the same engine path, clips and seed
+                    run = model_run(policies[row], part, body, seconds, seed=seed * 100_003 + b, device=device)
+                saved = {"clips": _json_values(score(run, part), len(part)),
+                         "paths": [run.joints[n, : run.lengths[n], 0, :2].round(3).tolist()
+                                   for n in range(len(part))]}
+                tmp = done.with_name(done.name + ".tmp")
+                tmp.write_text(json.dumps(saved))
+                os.replace(tmp, done)  # a batch is done only once whole
+            for clip, values in zip(part, saved["clips"]):
+                per_method[row].append({"clip": clip.name, "corpus": clip.corpus, **values})
+            paths[row] += saved["paths"]
+            bar.update(1)
     bar.close()
     rows = {}
-    for method in methods:
+    for method in rows_run:
         table = per_method[method]
         arrays = {k: np.array([np.nan if r[k] is None else r[k] for r in table], dtype=np.float64)
                   for k in ("time", "dt", "fs", "pen", "erp", "start_distance")}
@@ -368,10 +478,12 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
         "format": REPORT_FORMAT,
         "checkpoint": {"source": str(checkpoint) if checkpoint else None,
                        "sha256": policy.sha256 if policy else None},
+        "baselines": {b.label: {"source": b.source, "sha256": others[b.label].sha256, "ablation": b.ablation}
+                      for b in baselines},
         "stores": store_records, "split": split, "clips": len(selected), "seed": seed, "seconds": seconds,
         "protocol": {"clip_seconds": CLIP_SECONDS, "fps": CONTROLLER_FPS, "success_radius_m": SUCCESS_RADIUS},
         "rows": {m: {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in rows[m].items()}
-                 for m in methods},
+                 for m in rows_run},
         "per_clip": per_method,
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -385,6 +497,15 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
     return report
 
 
+def _read_batch(path: Path) -> dict | None:
+    """A finished batch of one row, or None when it is not there (or not whole: computed again)."""
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return saved if isinstance(saved, dict) and "clips" in saved and "paths" in saved else None
+
+
 def markdown_table(report: dict, name: str = "") -> str:
     """The paper's Table 1 layout: one row per method."""
     header = "| Method | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
@@ -394,6 +515,9 @@ def markdown_table(report: dict, name: str = "") -> str:
         label = METHOD_LABELS.get(method, method).format(name=name or "model")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("")
+    for label, b in report.get("baselines", {}).items():
+        lines.append(f"{label}: {b['source']} (sha256 {b['sha256'][:12]})" + (
+            f", the zoo's {b['ablation']!r} ablation of the model" if b.get("ablation") else "") + ".")
     lines.append(f"{report['clips']} clips of {report['protocol']['clip_seconds']:g} s from the {report['split']} split "
                  f"of {', '.join(Path(s['store']).name for s in report['stores'])}; {report['seconds']:g} s generated; "
                  "DT cm, Time s (successful clips), FS %, PEN voxels per frame, ERP m.")

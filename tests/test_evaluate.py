@@ -93,7 +93,7 @@ def test_hoi_eval_writes_the_report_resumes_and_registers(demo_store, tmp_path, 
     assert len(report["per_clip"]["model"]) == 2 and report["stores"][0]["content_hash"]
     assert "| GT | 100.00 | 0.00 |" in (out / "table.md").read_text()
     batches = sorted((out / "batches").rglob("batch-*.json"))
-    assert len(batches) == 2
+    assert len(batches) == 4  # 2 batches of each of 2 rows
     stamps = [b.stat().st_mtime_ns for b in batches]
     again = CliRunner().invoke(app, args)  # resumed: every batch is already there
     assert again.exit_code == 0 and [b.stat().st_mtime_ns for b in batches] == stamps
@@ -118,3 +118,143 @@ def test_revolving_door_run_reports_passage_and_collisions(body):
     assert result["pass_rate"] == 0.0 and result["time_to_pass"] is None
     assert all(0 <= a["collision_steps"] <= 6 for a in result["per_agent"])
     assert result["collisions_per_s"] <= 2 * 3 / 0.5 / 2  # at most one onset every other step
+
+
+# --- baselines: other checkpoints as rows of their own ------------------------------------------
+
+
+def untrained_weights(path, **model):
+    """An untrained tiny controller (seeded) as a weights file; ``model`` overrides its config."""
+    import torch
+
+    from hoi_controller.config import load_config
+    from hoi_controller.model import Controller
+    from hoi_controller.zoo.weights import write_weights
+
+    config = load_config(None, [f"model.{k}={str(v).lower()}" for k, v in model.items()], preset="tiny")
+    torch.manual_seed(0)
+    return write_weights(path, Controller(config.model).state_dict(), config)
+
+
+def eval_args(out, store, *extra):
+    return ["--shards", str(store), "--split", "train", "--clips", "2", "--seconds", "1", "--batch-size", "1",
+            "--no-plots", "--no-progress", "--out", str(out), *extra]
+
+
+def test_baseline_rows_roll_out_like_the_model_and_resume_per_row(demo_store, tiny_checkpoint, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from hoi_controller.cli_eval import app
+    from hoi_controller.policy import file_sha256
+
+    other = untrained_weights(tmp_path / "other.safetensors")
+    out = tmp_path / "report"
+    args = eval_args(out, demo_store, "--checkpoint", str(tiny_checkpoint), "--methods", "gt,model",
+                     "--baseline", f"same={tiny_checkpoint}", "--baseline", f"w/o FR={other}")
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "metrics.json").read_text())
+    # the paper's order: GT, other baselines, the model, then its ablations
+    assert list(report["rows"]) == ["gt", "same", "model", "w/o FR"] == list(report["per_clip"])
+    assert report["baselines"]["same"]["sha256"] == file_sha256(tiny_checkpoint) == report["checkpoint"]["sha256"]
+    assert report["baselines"]["w/o FR"] == {"source": str(other), "sha256": file_sha256(other), "ablation": None}
+    # the same checkpoint, rolled out again on its own: the same clips and seeds give the same figures
+    assert report["per_clip"]["same"] == report["per_clip"]["model"] and len(report["per_clip"]["same"]) == 2
+    assert report["per_clip"]["w/o FR"] != report["per_clip"]["model"]
+    assert [r["clip"] for r in report["per_clip"]["w/o FR"]] == [r["clip"] for r in report["per_clip"]["model"]]
+    table = (out / "table.md").read_text()
+    assert "| same |" in table and "| w/o FR |" in table and f"w/o FR: {other}" in table
+    rows = {p.name.split("-")[0]: p for p in next((out / "batches").iterdir()).iterdir()}
+    assert len(rows) == 4 and all(len(list(p.glob("batch-*.json"))) == 2 for p in rows.values())
+    kept = {p: p.stat().st_mtime_ns for p in (out / "batches").rglob("batch-*.json")}
+
+    # label 'same' now names the other checkpoint: its row is rolled out afresh (not the model's
+    # batches, not its own old ones); the model's and GT's batches are kept
+    again = CliRunner().invoke(app, eval_args(out, demo_store, "--checkpoint", str(tiny_checkpoint),
+                                              "--methods", "gt,model", "--baseline", f"same={other}"))
+    assert again.exit_code == 0, again.output
+    second = json.loads((out / "metrics.json").read_text())
+    assert list(second["rows"]) == ["gt", "same", "model"]
+    assert second["per_clip"]["same"] == report["per_clip"]["w/o FR"]
+    assert second["per_clip"]["model"] == report["per_clip"]["model"]
+    unchanged = [p for p, t in kept.items() if p.stat().st_mtime_ns == t]
+    assert len(unchanged) == len(kept) and len(list((out / "batches").rglob("batch-*.json"))) == len(kept) + 2
+
+
+@pytest.mark.parametrize("value, message", [
+    ("nolabel", "expected LABEL=CKPT"), ("=x.pt", "expected LABEL=CKPT"), ("lbl=", "expected LABEL=CKPT"),
+    ("model=x.pt", "built-in rows"), ("GT=x.pt", "built-in rows"),
+    ("a=no-such-zoo-model", "--baseline a=no-such-zoo-model: no-such-zoo-model: no such checkpoint"),
+    ("a={text}", "not a readable"), ("a={layout}", "feature layout"),
+    ("twice", "given more than once"),
+])
+def test_bad_baseline_values_are_refused_before_any_work(tmp_path, value, message):
+    from safetensors.torch import save_file
+    from typer.testing import CliRunner
+
+    from hoi_controller.cli_eval import app
+    from hoi_controller.zoo.weights import read_weights
+
+    text = tmp_path / "notes.safetensors"
+    text.write_text("not a checkpoint")
+    good = untrained_weights(tmp_path / "good.safetensors")
+    layout = tmp_path / "layout.safetensors"
+    weights = read_weights(good)
+    import json
+
+    save_file(weights.state, str(layout), metadata={
+        "format": "hoi-controller-weights-1", "config": json.dumps(weights.config.to_dict()),
+        "feature_layout_version": "999", "trained": "{}"})
+    if value == "twice":
+        extra = ["--baseline", f"a={good}", "--baseline", f"a={good}"]
+    else:
+        extra = ["--baseline", value.format(text=text, layout=layout)]
+    out = tmp_path / "report"
+    # the store does not exist: a refusal before any work names the baseline, not the store
+    result = CliRunner().invoke(app, eval_args(out, tmp_path / "missing.zarr", "--methods", "gt", *extra))
+    assert result.exit_code == 2, result.output
+    assert message in " ".join(result.output.split()) and "missing.zarr" not in result.output
+    assert "Traceback" not in result.output and not out.exists()
+
+
+def test_zoo_ablations_become_rows_of_their_model(demo_store, tmp_path, monkeypatch):
+    import json
+
+    from typer.testing import CliRunner
+
+    from hoi_controller import zoo
+    from hoi_controller.cli_eval import app
+    from hoi_controller.policy import file_sha256
+
+    registry = tmp_path / "zoo" / "registry.json"
+    monkeypatch.setenv("HOI_ZOO_REGISTRY", str(registry))
+    main = untrained_weights(tmp_path / "main.safetensors")
+    blind = untrained_weights(tmp_path / "blind.safetensors", use_occupancy=False)
+    for path, name, marks in ((main, "t-main", {}),
+                              (blind, "t-blind", {"ablation_of": "t-main", "ablation": "w/o occupancy"})):
+        folder = tmp_path / f"report-{name}"
+        folder.mkdir()
+        (folder / "metrics.json").write_text(json.dumps({
+            "checkpoint": {"source": str(path), "sha256": file_sha256(path)}, "rows": {}, "stores": [], "clips": 0}))
+        zoo.register(path, folder, name, **marks)
+    assert zoo.ablations_of("t-main") == [("w/o occupancy", "t-blind")]
+
+    out = tmp_path / "report"
+    args = eval_args(out, demo_store, "--checkpoint", "t-main", "--methods", "gt,model", "--clips", "1",
+                     "--baseline", f"by path={blind}")
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "metrics.json").read_text())
+    assert list(report["rows"]) == ["gt", "by path", "w/o occupancy", "model"]
+    assert report["baselines"]["w/o occupancy"]["source"] == "t-blind"
+    assert report["baselines"]["w/o occupancy"]["ablation"] == "w/o occupancy"
+    # the zoo's row is that checkpoint: the same figures as naming its file
+    assert report["per_clip"]["w/o occupancy"] == report["per_clip"]["by path"] != report["per_clip"]["model"]
+    assert "| w/o occupancy |" in (out / "table.md").read_text()
+
+    without = CliRunner().invoke(app, eval_args(tmp_path / "plain", demo_store, "--checkpoint", "t-main",
+                                                "--methods", "gt,model", "--clips", "1", "--no-ablations"))
+    assert without.exit_code == 0, without.output
+    assert list(json.loads((tmp_path / "plain" / "metrics.json").read_text())["rows"]) == ["gt", "model"]

@@ -13,6 +13,11 @@ Weights are safetensors (:mod:`hoi_controller.zoo.weights`): loading never unpic
 cached or shipped file is used offline. :func:`verify` re-hashes the local file.
 :func:`load` gives a :class:`~hoi_controller.policy.Policy`; ``load_policy("demo-tiny")`` is the
 same. ``$HOI_ZOO_REGISTRY`` points at another registry file (tests, private zoos).
+
+Ablations: an entry may say ``"ablation_of": "demo-tiny", "ablation": "w/o occupancy"`` (one of
+:data:`ABLATIONS`); reading the registry checks that the target is an entry (not itself an
+ablation) and that the entry's config really switches that part off (the target's leaves it on).
+:func:`ablations_of` lists them; ``hoi-eval --checkpoint NAME`` adds a row for each.
 """
 
 from __future__ import annotations
@@ -40,6 +45,13 @@ NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
 #: no sub-folders, no absolute path), as :func:`register` writes it.
 FILE_PATTERN = re.compile(r"^weights/[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 SHA256_PATTERN = re.compile(r"^[0-9a-f]{64}$")
+#: The paper's ablations (Table 1, in its row order) -> the config ``(section, key)`` that is false in such a model.
+ABLATIONS: dict[str, tuple[str, str]] = {
+    "w/o occupancy": ("model", "use_occupancy"),
+    "w/o L_pen": ("loss", "use_penetration"),
+    "w/o L_field": ("loss", "use_field"),
+    "w/o FR": ("model", "field_regulation"),
+}
 
 
 class ZooError(MobError):
@@ -69,7 +81,55 @@ def read_registry(path: Path | None = None) -> dict:
         raise ZooError(f"{path}: not a zoo registry of format {REGISTRY_FORMAT}")
     for name, item in data["models"].items():
         _check_entry(path, name, item)
+    for name, item in data["models"].items():
+        _check_ablation(f"{path}: entry {name!r}", name, item, data["models"])
     return data
+
+
+def ablation_switch(config: dict, label: str) -> bool | None:
+    """The value of ablation ``label``'s switch (:data:`ABLATIONS`) in ``config`` (a
+    :meth:`~hoi_controller.config.Config.to_dict` dict), None when the config lacks it."""
+    section, key = ABLATIONS[label]
+    part = config.get(section) if isinstance(config, dict) else None
+    value = part.get(key) if isinstance(part, dict) else None
+    return value if isinstance(value, bool) else None
+
+
+def _check_ablation(where: str, name: str, item: dict, models: dict) -> None:
+    """Refuse (:class:`ZooError` naming ``where`` and the field or config key) an ablation entry
+    whose target is missing or itself an ablation, whose label is not one of :data:`ABLATIONS`,
+    or whose config does not switch that part off (or whose target's does not leave it on)."""
+    target, label = item.get("ablation_of"), item.get("ablation")
+    if target is None and label is None:
+        return
+    if target is None or label is None:
+        raise ZooError(f"{where}: fields 'ablation_of' and 'ablation' go together (got only "
+                       f"{'ablation' if target is None else 'ablation_of'!r})")
+    if label not in ABLATIONS:
+        raise ZooError(f"{where}: field 'ablation' must be one of {', '.join(map(repr, ABLATIONS))}, got {label!r}")
+    if not isinstance(target, str) or target == name or target not in models:
+        raise ZooError(f"{where}: field 'ablation_of' must name another model of the zoo, got {target!r} "
+                       f"(known: {', '.join(sorted(set(models) - {name})) or 'none'})")
+    if models[target].get("ablation_of") is not None:
+        raise ZooError(f"{where}: field 'ablation_of' names {target!r}, itself an ablation; name the full model")
+    section, key = ABLATIONS[label]
+    own = ablation_switch(item.get("config"), label)
+    if own is not False:
+        raise ZooError(f"{where}: ablation {label!r} needs config {section}.{key} false, got "
+                       f"{'missing' if own is None else str(own).lower()}: its weights are not that ablation")
+    theirs = ablation_switch(models[target].get("config"), label)
+    if theirs is not True:
+        raise ZooError(f"{where}: ablation {label!r} of {target!r} needs {target!r}'s config {section}.{key} true, "
+                       f"got {'missing' if theirs is None else str(theirs).lower()}")
+
+
+def ablations_of(name: str) -> list[tuple[str, str]]:
+    """``[(ablation label, zoo name)]`` of the registered ablations of ``name``, in
+    :data:`ABLATIONS` order (then by name)."""
+    models = read_registry()["models"]
+    found = [(item["ablation"], other) for other, item in models.items() if item.get("ablation_of") == name]
+    order = list(ABLATIONS)
+    return sorted(found, key=lambda pair: (order.index(pair[0]), pair[1]))
 
 
 def _check_entry(path: Path, name: str, item: object) -> None:
@@ -266,12 +326,15 @@ def _store_record(path: str) -> dict:
 
 
 def register(checkpoint: str | os.PathLike, report: str | os.PathLike, name: str, licence: str = "Apache-2.0",
-             description: str = "", url: str | None = None, registry: Path | None = None) -> dict:
+             description: str = "", url: str | None = None, registry: Path | None = None,
+             ablation_of: str | None = None, ablation: str | None = None) -> dict:
     """Add (or replace) zoo entry ``name`` for ``checkpoint`` with the metrics of ``report``.
 
     The report must have evaluated exactly this checkpoint file (its recorded sha256). The
     weights are written as ``weights/<name>.safetensors`` beside the registry; the entry's
-    ``url`` (optional) says where others download them. Registry and weights are written beside
+    ``url`` (optional) says where others download them. ``ablation_of`` and ``ablation`` (both
+    or neither) register it as that ablation of another entry, checked against the
+    checkpoint's config before anything is written. Registry and weights are written beside
     and renamed. Returns the entry.
     """
     checkpoint, report = Path(checkpoint), Path(report)
@@ -287,6 +350,14 @@ def register(checkpoint: str | os.PathLike, report: str | os.PathLike, name: str
                        f"{actual}: evaluate this checkpoint first (hoi-eval --checkpoint {checkpoint})")
     state, config, trained = checkpoint_weights(checkpoint)
     registry = registry or registry_path()
+    zoo = read_registry(registry)
+    marks = {k: v for k, v in (("ablation_of", ablation_of), ("ablation", ablation)) if v is not None}
+    # the zoo as it will be, checked before anything is written (an entry replaced under an
+    # ablation must still leave the ablated part on)
+    planned = {**zoo["models"], name: {**marks, "config": config.to_dict()}}
+    for other, planned_item in planned.items():
+        _check_ablation(f"{checkpoint} as {name!r}" if other == name else f"{registry}: entry {other!r}", other,
+                        planned_item, planned)
     weights = write_weights(registry.parent / "weights" / f"{name}{WEIGHTS_SUFFIX}", state, config, trained)
     from mob_builder.canonical.features import FEATURE_LAYOUT_VERSION
 
@@ -304,8 +375,8 @@ def register(checkpoint: str | os.PathLike, report: str | os.PathLike, name: str
                  "seed": data.get("seed"), "checkpoint_sha256": evaluated,
                  "report_sha256": sha256_file(report / "metrics.json" if report.is_dir() else report)},
         "registered": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        **marks,
     }
-    zoo = read_registry(registry)
     zoo["models"][name] = item
     tmp = registry.with_name(registry.name + ".tmp")
     tmp.write_text(json.dumps(zoo, indent=1, sort_keys=True) + "\n")

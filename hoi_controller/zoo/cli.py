@@ -40,7 +40,8 @@ def list_() -> None:
         for name in sorted(models):
             item = models[name]
             here = "local" if zoo.local_path(name) else "remote"
-            typer.echo(f"{name:<16} {item['bytes'] / 1e6:6.2f} MB  {here:<6}  {_row(item.get('metrics', {}))}")
+            of = f"  ({item['ablation']} of {item['ablation_of']})" if item.get("ablation_of") else ""
+            typer.echo(f"{name:<16} {item['bytes'] / 1e6:6.2f} MB  {here:<6}  {_row(item.get('metrics', {}))}{of}")
         if not models:
             typer.echo(f"(no models in {zoo.registry_path()})")
     except MobError as exc:
@@ -49,11 +50,13 @@ def list_() -> None:
 
 @app.command()
 def show(name: Annotated[str, typer.Argument(help="Zoo model name.")]) -> None:
-    """The registry entry of NAME as JSON."""
+    """The registry entry of NAME as JSON, with "ablations": {label: zoo name} of the entries
+    registered as its ablations (hoi-eval --checkpoint NAME adds their rows)."""
     from hoi_controller import zoo
 
     try:
-        typer.echo(json.dumps(zoo.entry(name), indent=1, sort_keys=True))
+        item = dict(zoo.entry(name), ablations=dict(zoo.ablations_of(name)))
+        typer.echo(json.dumps(item, indent=1, sort_keys=True))
     except MobError as exc:
         _fail(exc)
 
@@ -91,13 +94,16 @@ def register(
     licence: Annotated[str, typer.Option(help="Licence of the weights.")] = "Apache-2.0",
     description: Annotated[str, typer.Option(help="One line on what it is.")] = "",
     url: Annotated[str | None, typer.Option(help="https:// or file:// URL others download the weights from.")] = None,
+    ablation_of: Annotated[str | None, typer.Option(help="Register it as an ablation of this zoo model (with --ablation).")] = None,
+    ablation: Annotated[str | None, typer.Option(help="Which ablation: 'w/o occupancy', 'w/o FR', 'w/o L_pen' or 'w/o L_field' (its config must switch that off).")] = None,
 ) -> None:
     """Write NAME's registry entry: safetensors weights, hashes, training stores and the
     metrics of the eval report (which must have evaluated exactly CHECKPOINT)."""
     from hoi_controller import zoo
 
     try:
-        item = zoo.register(checkpoint, eval_, name, licence=licence, description=description, url=url)
+        item = zoo.register(checkpoint, eval_, name, licence=licence, description=description, url=url,
+                            ablation_of=ablation_of, ablation=ablation)
     except MobError as exc:
         _fail(exc)
     typer.echo(f"registered {name}: {item['file']} ({item['bytes'] / 1e6:.2f} MB, sha256 {item['sha256']}); "
