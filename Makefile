@@ -42,20 +42,36 @@ endif
 
 # demo-tiny, the zoo's shipped entry: the tiny config trained on the demo store on CPU, evaluated on
 # its test split, registered (hoi_controller/zoo/registry.json + weights/demo-tiny.safetensors).
+# Beside it its "w/o occupancy" ablation, demo-tiny-no-occupancy: the same config, iterations and
+# batch with model.use_occupancy=false, evaluated on its own (its registry figures) and as a row of
+# demo-tiny's table, registered as demo-tiny's ablation (hoi-eval --checkpoint demo-tiny adds its row).
 ZOO_STORE ?= demo.zarr
 ZOO_RUN ?= runs/demo-tiny
+ZOO_ABLATION_RUN ?= runs/demo-tiny-no-occupancy
 ZOO_ITERATIONS ?= 100
 ZOO_BATCH ?= 16
-ZOO_CHECKPOINT = $(ZOO_RUN)/checkpoints/step-$(shell printf %07d $(ZOO_ITERATIONS)).pt
+ZOO_STEP = step-$(shell printf %07d $(ZOO_ITERATIONS)).pt
+ZOO_CHECKPOINT = $(ZOO_RUN)/checkpoints/$(ZOO_STEP)
+ZOO_ABLATION_CHECKPOINT = $(ZOO_ABLATION_RUN)/checkpoints/$(ZOO_STEP)
+ZOO_TRAIN = $(BIN)/hoi-train --shards $(ZOO_STORE) --config tiny --set train.iterations=$(ZOO_ITERATIONS) \
+	--set train.batch_size=$(ZOO_BATCH) --set train.log_every=10 --device cpu --no-tensorboard
 zoo-demo: install
 	$(BIN)/mob-builder demo-corpus $(DEMO_DIR) --n $(DEMO_N) --seed 0
 	$(BIN)/mob-builder ingest $(DEMO_DIR) --corpus amass --out $(ZOO_STORE) --workers $(WORKERS)
 	$(BIN)/mob-builder windows $(ZOO_STORE) --workers $(WORKERS)
-	$(BIN)/hoi-train --shards $(ZOO_STORE) --config tiny --set train.iterations=$(ZOO_ITERATIONS) --set train.batch_size=$(ZOO_BATCH) --set train.log_every=10 --out $(ZOO_RUN) --device cpu --no-tensorboard
-	$(BIN)/hoi-eval --checkpoint $(ZOO_CHECKPOINT) --shards $(ZOO_STORE) --split test --out $(ZOO_RUN)/eval --device cpu
+	$(ZOO_TRAIN) --out $(ZOO_RUN)
+	$(ZOO_TRAIN) --set model.use_occupancy=false --out $(ZOO_ABLATION_RUN)
+	$(BIN)/hoi-eval --checkpoint $(ZOO_ABLATION_CHECKPOINT) --shards $(ZOO_STORE) --split test \
+		--out $(ZOO_ABLATION_RUN)/eval --device cpu
+	$(BIN)/hoi-eval --checkpoint $(ZOO_CHECKPOINT) --shards $(ZOO_STORE) --split test --out $(ZOO_RUN)/eval \
+		--baseline "w/o occupancy=$(ZOO_ABLATION_CHECKPOINT)" --device cpu
 	$(BIN)/hoi-zoo register $(ZOO_CHECKPOINT) --eval $(ZOO_RUN)/eval --name demo-tiny \
 		--description "tiny config (d=64), $(ZOO_ITERATIONS) iterations of batch $(ZOO_BATCH) on the 24-motion demo store, CPU"
+	$(BIN)/hoi-zoo register $(ZOO_ABLATION_CHECKPOINT) --eval $(ZOO_ABLATION_RUN)/eval --name demo-tiny-no-occupancy \
+		--ablation-of demo-tiny --ablation "w/o occupancy" \
+		--description "demo-tiny w/o occupancy: the same training with model.use_occupancy=false"
 	$(BIN)/hoi-zoo verify demo-tiny
+	$(BIN)/hoi-zoo verify demo-tiny-no-occupancy
 
 test: install
 	$(BIN)/python -m pytest -q

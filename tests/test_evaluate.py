@@ -137,7 +137,8 @@ def untrained_weights(path, **model):
 
 
 def eval_args(out, store, *extra):
-    return ["--shards", str(store), "--split", "train", "--clips", "2", "--seconds", "1", "--batch-size", "1",
+    """hoi-eval on 2 train clips of ``store`` in one batch, 1 s each (flags given later win)."""
+    return ["--shards", str(store), "--split", "train", "--clips", "2", "--seconds", "1", "--batch-size", "2",
             "--no-plots", "--no-progress", "--out", str(out), *extra]
 
 
@@ -167,7 +168,7 @@ def test_baseline_rows_roll_out_like_the_model_and_resume_per_row(demo_store, ti
     table = (out / "table.md").read_text()
     assert "| same |" in table and "| w/o FR |" in table and f"w/o FR: {other}" in table
     rows = {p.name.split("-")[0]: p for p in next((out / "batches").iterdir()).iterdir()}
-    assert len(rows) == 4 and all(len(list(p.glob("batch-*.json"))) == 2 for p in rows.values())
+    assert len(rows) == 4 and all(len(list(p.glob("batch-*.json"))) == 1 for p in rows.values())
     kept = {p: p.stat().st_mtime_ns for p in (out / "batches").rglob("batch-*.json")}
 
     # label 'same' now names the other checkpoint: its row is rolled out afresh (not the model's
@@ -180,7 +181,7 @@ def test_baseline_rows_roll_out_like_the_model_and_resume_per_row(demo_store, ti
     assert second["per_clip"]["same"] == report["per_clip"]["w/o FR"]
     assert second["per_clip"]["model"] == report["per_clip"]["model"]
     unchanged = [p for p, t in kept.items() if p.stat().st_mtime_ns == t]
-    assert len(unchanged) == len(kept) and len(list((out / "batches").rglob("batch-*.json"))) == len(kept) + 2
+    assert len(unchanged) == len(kept) and len(list((out / "batches").rglob("batch-*.json"))) == len(kept) + 1
 
 
 @pytest.mark.parametrize("value, message", [

@@ -290,3 +290,53 @@ def test_a_checkpoint_whose_config_misfits_its_tensors_is_refused_before_buildin
     with pytest.raises(PolicyError, match=r"misfit\.pt: .*wrong shape.*from the config"):
         load_policy(path)
     assert "cpu" not in built
+
+
+# --- ablations: entries that say which part of another entry's model they switch off ------------
+
+
+def _no_occupancy_weights(path):
+    from hoi_controller.config import load_config
+
+    config = load_config(None, ["model.use_occupancy=false"], preset="tiny")
+    torch.manual_seed(1)
+    return write_weights(path, Controller(config.model).state_dict(), config)
+
+
+def test_ablation_entries_are_registered_listed_and_validated(private_zoo, weights_file, tmp_path):
+    runner = CliRunner()
+    zoo.register(weights_file, report_for(weights_file, tmp_path / "r-main"), "main")
+    blind = _no_occupancy_weights(tmp_path / "blind.safetensors")
+    report = report_for(blind, tmp_path / "r-blind")
+    before = private_zoo.read_text()
+    # mislabelled: these weights keep field regulation on; refused naming the key, nothing written
+    refused = runner.invoke(app, ["register", str(blind), "--eval", str(report), "--name", "blind",
+                                  "--ablation-of", "main", "--ablation", "w/o FR"])
+    assert refused.exit_code == 1 and "model.field_regulation false, got true" in " ".join(refused.output.split())
+    with pytest.raises(zoo.ZooError, match=r"'ablation' must be one of .*'w/o occupancy'.*got 'w/o legs'"):
+        zoo.register(blind, report, "blind", ablation_of="main", ablation="w/o legs")
+    with pytest.raises(zoo.ZooError, match=r"'ablation_of' must name another model of the zoo, got 'nope'"):
+        zoo.register(blind, report, "blind", ablation_of="nope", ablation="w/o occupancy")
+    with pytest.raises(zoo.ZooError, match="'ablation_of' and 'ablation' go together"):
+        zoo.register(blind, report, "blind", ablation_of="main")
+    assert private_zoo.read_text() == before and not (private_zoo.parent / "weights/blind.safetensors").exists()
+
+    result = runner.invoke(app, ["register", str(blind), "--eval", str(report), "--name", "blind",
+                                 "--ablation-of", "main", "--ablation", "w/o occupancy"])
+    assert result.exit_code == 0, result.output
+    assert zoo.ablations_of("main") == [("w/o occupancy", "blind")] and zoo.ablations_of("blind") == []
+    assert json.loads(runner.invoke(app, ["show", "main"]).output)["ablations"] == {"w/o occupancy": "blind"}
+    assert "(w/o occupancy of main)" in runner.invoke(app, ["list"]).output
+
+    # a hand-edited entry whose config is not the ablation it claims: refused when the registry is read
+    registry = json.loads(private_zoo.read_text())
+    registry["models"]["blind"]["config"]["model"]["use_occupancy"] = True
+    private_zoo.write_text(json.dumps(registry))
+    with pytest.raises(zoo.ZooError, match=r"entry 'blind': ablation 'w/o occupancy' needs config "
+                                           r"model\.use_occupancy false, got true"):
+        zoo.entry("main")
+    registry["models"]["blind"]["config"]["model"]["use_occupancy"] = False
+    registry["models"]["main"]["config"]["model"]["use_occupancy"] = False  # the target has none to remove
+    private_zoo.write_text(json.dumps(registry))
+    with pytest.raises(zoo.ZooError, match=r"needs 'main''s config model\.use_occupancy true, got false"):
+        zoo.names()

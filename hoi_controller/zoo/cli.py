@@ -37,11 +37,12 @@ def list_() -> None:
 
     try:
         models = zoo.read_registry()["models"]
+        width = max([16, *map(len, models)])
         for name in sorted(models):
             item = models[name]
             here = "local" if zoo.local_path(name) else "remote"
             of = f"  ({item['ablation']} of {item['ablation_of']})" if item.get("ablation_of") else ""
-            typer.echo(f"{name:<16} {item['bytes'] / 1e6:6.2f} MB  {here:<6}  {_row(item.get('metrics', {}))}{of}")
+            typer.echo(f"{name:<{width}} {item['bytes'] / 1e6:6.2f} MB  {here:<6}  {_row(item.get('metrics', {}))}{of}")
         if not models:
             typer.echo(f"(no models in {zoo.registry_path()})")
     except MobError as exc:
