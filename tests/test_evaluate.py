@@ -254,6 +254,15 @@ def test_zoo_ablations_become_rows_of_their_model(demo_store, tmp_path, monkeypa
     # the zoo's row is that checkpoint: the same figures as naming its file
     assert report["per_clip"]["w/o occupancy"] == report["per_clip"]["by path"] != report["per_clip"]["model"]
     assert "| w/o occupancy |" in (out / "table.md").read_text()
+    # registered from this report, the model's entry records the rows' checkpoints
+    import shutil
+
+    evaluated = shutil.copy(zoo.local_path("t-main"), tmp_path / "evaluated.safetensors")  # the file hoi-eval read
+    item = zoo.register(evaluated, out, "t-main")
+    assert item["eval"]["baselines"]["w/o occupancy"] == {"source": "t-blind",
+                                                        "sha256": file_sha256(zoo.local_path("t-blind"))}
+    assert item["metrics"]["w/o occupancy"] == report["rows"]["w/o occupancy"]
+    assert zoo.ablations_of("t-main") == [("w/o occupancy", "t-blind")]  # re-registered, still its ablation
 
     without = CliRunner().invoke(app, eval_args(tmp_path / "plain", demo_store, "--checkpoint", "t-main",
                                                 "--methods", "gt,model", "--clips", "1", "--no-ablations"))

@@ -373,6 +373,8 @@ def register(checkpoint: str | os.PathLike, report: str | os.PathLike, name: str
         "eval": {"stores": [dict(s, store=Path(str(s.get("store", ""))).name) for s in data["stores"]],
                  "split": data.get("split"), "clips": data["clips"],
                  "seed": data.get("seed"), "checkpoint_sha256": evaluated,
+                 "baselines": {label: {"source": str(b.get("source")), "sha256": b.get("sha256")}
+                               for label, b in (data.get("baselines") or {}).items() if isinstance(b, dict)},
                  "report_sha256": sha256_file(report / "metrics.json" if report.is_dir() else report)},
         "registered": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         **marks,
