@@ -121,6 +121,9 @@ def _load_baselines(baselines: list[Baseline], device) -> dict[str, object]:
     from hoi_controller.zoo import ABLATIONS
 
     labels = [b.label for b in baselines]
+    builtin = [x for x in labels if x in METHODS]
+    if builtin:
+        raise EvalUsageError(f"baseline label {builtin[0]!r} is one of the built-in rows")
     repeated = sorted({x for x in labels if labels.count(x) > 1})
     if repeated:
         raise EvalUsageError(f"--baseline label {repeated[0]!r} given more than once")
