@@ -47,7 +47,7 @@ endif
 # demo-tiny's table, registered as demo-tiny's ablation (hoi-eval --checkpoint demo-tiny adds its row).
 ZOO_STORE ?= demo.zarr
 ZOO_RUN ?= runs/demo-tiny
-ZOO_ABLATION_RUN ?= runs/demo-tiny-no-occupancy
+ZOO_ABLATION_RUN ?= $(ZOO_RUN)-no-occupancy
 ZOO_ITERATIONS ?= 100
 ZOO_BATCH ?= 16
 ZOO_STEP = step-$(shell printf %07d $(ZOO_ITERATIONS)).pt

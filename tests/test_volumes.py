@@ -173,9 +173,9 @@ def _lattice_cells_by_points(volumes, volume_index, ixy, iz, m, cells):
 
 
 @pytest.mark.parametrize("m, heights", [(2, (7, 30)), (3, (61, 62, 63, 64, 130))])
-def test_lattice_cells_is_the_or_of_each_cells_lattice_points(m, heights):
-    """Column words (63 bits a word: columns of 1, 2 and 3 words) give what looking up every
-    lattice point gives, for indices inside, across and outside the volumes."""
+def test_lattice_cells_is_the_or_of_each_cells_lattice_points(m, heights, monkeypatch):
+    """Point lookups and column words (63 bits a word: columns of 1, 2 and 3 words) both give what looking up every lattice point gives, for indices inside, across and outside the
+    volumes, and heights that skip a voxel (float rounding does that)."""
     rng = np.random.default_rng(m)
     dense = [rng.random((9, 11, h)) < 0.004 for h in heights]
     volumes = SceneVolumes.from_dense(dense, np.zeros((len(dense), 3)), np.full(len(dense), 0.04))
@@ -185,9 +185,14 @@ def test_lattice_cells_is_the_or_of_each_cells_lattice_points(m, heights):
     ixy = torch.as_tensor(rng.integers(-1, 11, (b, n, n, 2)))
     tall = np.asarray(heights)[volume_index.numpy()]
     start = torch.as_tensor(rng.integers(-3, tall - n // 2))[:, None]  # some bands cross the bottom or top
-    iz = start + torch.cumsum(torch.as_tensor(rng.integers(0, 2, (b, n))), dim=1)  # steps of 0 or 1 voxel
-    got = volumes.lattice_cells(volume_index, ixy, iz, m, cells)
+    iz = start + torch.cumsum(torch.as_tensor(rng.integers(0, 3, (b, n))), dim=1)  # steps of 0, 1 or 2 voxels
     want = _lattice_cells_by_points(volumes, volume_index, ixy, iz, m, cells)
+    monkeypatch.setattr(volumes_module, "BUILD_AFTER", 10**9)  # too few lookups: every point looked up
+    got = volumes.lattice_cells(volume_index, ixy, iz, m, cells)
+    assert volumes._words is None
     assert got.shape == (b, cells, cells, cells)
     assert torch.equal(got, want)
+    monkeypatch.setattr(volumes_module, "BUILD_AFTER", 0)  # enough: column words built, kept and read
+    assert torch.equal(volumes.lattice_cells(volume_index, ixy, iz, m, cells), want)
+    assert volumes._words is not None
     assert 0 < int(want.sum()) < want.numel()  # both solid and free cells were tested

@@ -132,6 +132,7 @@ class SceneVolumes:
         self._starts: torch.Tensor | None = None
         self._prefix: torch.Tensor | None = None
         self._words: torch.Tensor | None = None
+        self._lookups = 0  # lattice points looked up so far: lattice_cells builds column_words once they add up
         self._coarse: dict[tuple[int, ...], SceneVolumes] = {}
 
     # -- making and moving ----------------------------------------------------------------
@@ -300,31 +301,52 @@ class SceneVolumes:
         solid if any lattice voxel ``(ixy[a, c], iz[e])`` with ``a in [i m, i m + m]``, ``c in
         [j m, j m + m]``, ``e in [k m, k m + m]`` is (any index range; outside = solid).
 
-        ``ixy [b, L, L, 2]`` horizontal voxel indices and ``iz [b, L]`` nondecreasing heights
-        (``L = cells m + 1``) of volumes ``volume_index [b]`` (canonical occupancy's test points).
-        Consecutive heights must differ by at most one voxel, so a cell's heights are every voxel
-        from ``iz[k m]`` to ``iz[k m + m]``: the cell is then solid iff the union of its lattice
-        columns has a solid bit in that band. One column-word lookup per lattice column, an OR
-        over each cell's ``(m + 1)^2`` columns, and one mask per cell height: the same result as
-        looking up all ``L^3`` points and OR-ing each cell's block, with ``L^2`` lookups instead of ``L^3``.
+        ``ixy [b, L, L, 2]`` horizontal voxel indices and ``iz [b, L]`` heights (``L = cells m +
+        1``) of volumes ``volume_index [b]`` (canonical occupancy's test points). The heights of a
+        cell are one mask of bits (one bit per lattice height, so a float rounding that makes two
+        neighbouring heights skip a voxel skips it here too); the cell is solid iff the OR of its
+        ``(m + 1)^2`` lattice columns has a solid bit under that mask. The same result as looking
+        up all ``L^3`` points and OR-ing each cell's block, with ``L^2`` column lookups.
+
+        Columns come from :attr:`column_words`, built for the whole batch once its lookups add up
+        (:data:`BUILD_AFTER`); until then every lattice point is looked up in :attr:`solid`, so a
+        volume read for one step (a dynamic scene at one time) never packs its columns.
         """
-        words, starts = self.column_words, self.column_starts
         shapes = self.shapes[volume_index]  # [b, 3]
         i, j = padded_ij(ixy[..., 0], ixy[..., 1], shapes[:, None, None, :])
-        rows = starts[volume_index][:, None, None] + i * (shapes[:, None, None, 1] + 2) + j  # [b, L, L]
-        union = words[rows]  # [b, L, L, W]
+        heights = padded_height(iz, shapes[:, 2:3])  # [b, L] padded, on the border outside
+        self._lookups += i.numel() * iz.shape[1]
+        if self._words is None and self._lookups < BUILD_AFTER * self._column_count() * (int(self.shapes[:, 2].max()) + 2):
+            return self._lattice_points(volume_index, i, j, heights, m, cells)
+        words = self.column_words
+        rows = self.column_starts[volume_index][:, None, None] + i * (shapes[:, None, None, 1] + 2) + j
+        union, width = words[rows], words.shape[1]  # [b, L, L, W]
         for axis in (1, 2):  # each cell's (m + 1) columns along x, then y (blocks share their ends)
             block = union.narrow(axis, 0, cells * m).unflatten(axis, (cells, m))  # [.., cells, m, ..]
             tail = union[(slice(None),) * axis + (slice(m, None, m),)]  # lattice (i + 1) m: the shared end
             union = _or_reduce(block, axis + 1) | tail  # [.., cells, ..]
-        height = shapes[:, 2:3] + 1  # top padded height
-        low = torch.minimum((iz[:, 0:cells * m:m] + 1).clamp(min=0), height)  # [b, cells] padded, inclusive
-        high = torch.minimum((iz[:, m::m] + 1).clamp(min=0), height)
-        band = _bit_band(low, high, words.shape[1])  # [b, cells, W]
-        if words.shape[1] == 1:  # columns of up to 61 voxels (2.4 m at 4 cm): no reduction over words
+        bits = _bit_band(heights, heights, width)  # [b, L, W] one bit per lattice height
+        block = bits.narrow(1, 0, cells * m).unflatten(1, (cells, m))
+        band = _or_reduce(block, 2) | bits[:, m::m]  # [b, cells, W]
+        if width == 1:  # columns of up to 61 voxels (2.4 m at 4 cm): no reduction over words
             return (union[:, :, :, None, 0] & band[:, None, None, :, 0]) != 0
         hit = union[:, :, :, None, :] & band[:, None, None, :, :]  # [b, cells, cells, cells, W]
         return (hit != 0).any(dim=-1)
+
+    def _lattice_points(self, volume_index: torch.Tensor, i: torch.Tensor, j: torch.Tensor,
+                        heights: torch.Tensor, m: int, cells: int) -> torch.Tensor:
+        """Cells ``[b, cells, cells, cells]`` by looking up every lattice point in :attr:`solid`
+        (padded ``i, j [b, L, L]``, padded ``heights [b, L]``) and OR-ing each cell's block."""
+        shapes = self.shapes[volume_index][:, None, None, :]
+        column = self.starts[volume_index][:, None, None] + (i * (shapes[..., 1] + 2) + j) * (shapes[..., 2] + 2)
+        block = self.solid[column[..., None] + heights[:, None, None, :]].view(torch.uint8)  # [b, L, L, L]
+        for axis in (1, 2, 3):  # the OR of each (m+1)^3 block, as a max over uint8 (faster than bool any)
+            block = block.unfold(axis, m + 1, m).amax(dim=-1)
+        return block.view(torch.bool)
+
+    def _column_count(self) -> int:
+        padded = self.shapes + 2
+        return int((padded[:, 0] * padded[:, 1]).sum())
 
     def column_counts(self, volume_index: torch.Tensor, ixy: torch.Tensor, k_low: torch.Tensor,
                       k_high: torch.Tensor) -> torch.Tensor:
@@ -349,6 +371,11 @@ class SceneVolumes:
 
 
 WORD_BITS = 63  # bits per column word: int64 without its sign bit, so words are plain non-negative sums
+#: lattice_cells looks lattice points up one by one until they add up to BUILD_AFTER times the
+#: batch's (padded) voxels, then builds column_words once and reads columns: building costs about
+#: a pass over the volume, so a volume read for one step (a dynamic scene at one time) never pays
+#: it and a static scene read every step pays it once
+BUILD_AFTER = 2
 
 
 def _column_words(solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tensor,
@@ -358,8 +385,6 @@ def _column_words(solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tenso
     padded = (shapes + 2).tolist()
     height = max((p[2] for p in padded), default=1)
     width = -(-height // WORD_BITS)
-    weights = torch.ones(WORD_BITS, dtype=torch.int64, device=solid.device) << torch.arange(
-        WORD_BITS, dtype=torch.int64, device=solid.device)
     rows = [p[0] * p[1] for p in padded]
     column_starts = torch.tensor([0] + rows[:-1], dtype=torch.int64, device=solid.device).cumsum(0)[:len(rows)]
     words = torch.zeros((sum(rows), width), dtype=torch.int64, device=solid.device)
@@ -369,11 +394,17 @@ def _column_words(solid: torch.Tensor, starts: torch.Tensor, shapes: torch.Tenso
         step = max(1, slab_voxels // max(py * width * WORD_BITS, 1))
         for x in range(0, px, step):
             slab = volume[x:x + step]  # [s, py, pz]
-            bits = torch.zeros((slab.shape[0], py, width * WORD_BITS), dtype=torch.int64, device=solid.device)
-            bits[..., :pz] = slab
-            out = words[first + x * py:first + (x + slab.shape[0]) * py]
-            out.copy_((bits.view(-1, width, WORD_BITS) * weights).sum(-1))
+            flags = torch.zeros((slab.shape[0] * py, width * WORD_BITS), dtype=torch.bool, device=solid.device)
+            flags[:, :pz] = slab.reshape(-1, pz)
+            words[first + x * py:first + (x + slab.shape[0]) * py] = _pack_words(flags, width)
     return words, column_starts
+
+
+def _pack_words(flags: torch.Tensor, width: int) -> torch.Tensor:
+    """``[n, width * 63]`` bool -> ``[n, width]`` int64 words (flag ``p`` is bit ``p % 63`` of word ``p // 63``)."""
+    weights = torch.ones(WORD_BITS, dtype=torch.int64, device=flags.device) << torch.arange(
+        WORD_BITS, dtype=torch.int64, device=flags.device)
+    return (flags.view(-1, width, WORD_BITS).to(torch.int64) * weights).sum(-1)
 
 
 def _or_reduce(words: torch.Tensor, dim: int) -> torch.Tensor:
