@@ -19,9 +19,11 @@ import numpy as np
 import torch
 
 from hoi_controller.config import load_config
-from hoi_controller.model import Controller
+from hoi_controller.model import SPARSE_EMBED_WIDTH, Controller
 from hoi_controller.policy import Policy
 from hoi_controller.rollout import RolloutEngine, standing_start
+from mob_builder.canonical.features import GOAL_PARTS, GOAL_WIDTH, HISTORY_LAYOUT, STATE_LAYOUT
+from mob_builder.canonical.occupancy import NUM_CELLS
 from mob_builder.grid import VoxelGrid
 from mob_builder.scene import StaticScene
 
@@ -85,9 +87,10 @@ def network_flops(controller: Controller, device) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
     n = 8
-    args = (torch.zeros(n, 269, device=device), torch.zeros(n, 37, device=device), torch.zeros(n, 15, device=device),
-            torch.ones(n, 5, dtype=torch.bool, device=device), torch.zeros(n, 25**3, dtype=torch.bool, device=device),
-            torch.ones(n, dtype=torch.bool, device=device), torch.zeros(n, controller.config.noise_dim, device=device))
+    args = (torch.zeros(n, STATE_LAYOUT.width, device=device), torch.zeros(n, HISTORY_LAYOUT.width, device=device),
+            torch.zeros(n, GOAL_WIDTH, device=device), torch.ones(n, GOAL_PARTS, dtype=torch.bool, device=device),
+            torch.zeros(n, NUM_CELLS, dtype=torch.bool, device=device), torch.ones(n, dtype=torch.bool, device=device),
+            torch.zeros(n, controller.config.noise_dim, device=device))
     with FlopCounterMode(display=False) as counter:  # dense path: the counter needs autograd on
         controller(*args)
     return counter.get_total_flops() / n
@@ -161,11 +164,13 @@ def main() -> None:
     print(f"network: {flops / 1e6:.1f} MFLOP per agent-step; this device's float32 matrix product runs at "
           f"{rate / 1e9:.1f} GFLOP/s, so the network alone keeps at most {rate / (10 * flops):,.0f} agents at "
           f"10 Hz (arithmetic ceiling, before occupancy, field and the rest)")
+    sparse = device.type == "cpu" and controller.config.d_model >= SPARSE_EMBED_WIDTH  # batch 1 reads a few columns
     dense = sum(p.numel() * p.element_size() for name, p in controller.named_parameters()
-                if not name.startswith("occupancy_embed."))
+                if not (sparse and name.startswith("occupancy_embed.")))
     stream = read_rate(device)
-    print(f"batch 1: the network reads its {dense / 1e6:.0f} MB of weights besides the occupancy embedding every "
-          f"step; at this device's {stream / 1e9:.1f} GB/s streaming rate that alone takes {dense / stream * 1e3:.1f} ms")
+    print(f"batch 1: the network reads {dense / 1e6:.0f} MB of weights every step "
+          f"({'besides the sparsely read' if sparse else 'with the'} occupancy embedding); at this device's "
+          f"{stream / 1e9:.1f} GB/s streaming rate that alone takes {dense / stream * 1e3:.1f} ms")
     print("goals: batch-1 step under 10 ms on CPU; 64 agents in real time (x real time >= 1) on 2 CPU cores; "
           "10,000 agents in real time on one GPU")
 

@@ -94,8 +94,9 @@ def parse_baseline(text: str) -> Baseline:
         raise EvalUsageError(f"--baseline {text!r}: expected LABEL=CKPT or LABEL=ZOO_NAME (e.g. 'w/o occupancy=run.pt')")
     if label.lower() in {m.lower() for m in METHODS} | {"gt"}:
         raise EvalUsageError(f"--baseline {text!r}: the label {label!r} is one of the built-in rows")
-    if len(label) > 64 or not label.isprintable() or "|" in label:
-        raise EvalUsageError(f"--baseline {text!r}: a label is at most 64 printable characters, without '|'")
+    if len(label) > 64 or not label.isprintable() or any(c in label for c in "|{}$"):
+        raise EvalUsageError(f"--baseline {text!r}: a label is at most 64 printable characters, without "
+                             "'|', '{', '}' or '$' (table and plot markup)")
     return Baseline(label, source)
 
 
@@ -515,7 +516,7 @@ def markdown_table(report: dict, name: str = "") -> str:
     lines = [header, "|---" * (len(TABLE_COLUMNS) + 1) + "|"]
     for method, row in report["rows"].items():
         cells = ["-" if row.get(k) is None else f"{row[k]:.2f}" for k, _ in TABLE_COLUMNS]
-        label = METHOD_LABELS.get(method, method).format(name=name or "model")
+        label = METHOD_LABELS[method].format(name=name or "model") if method in METHOD_LABELS else method
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("")
     for label, b in report.get("baselines", {}).items():

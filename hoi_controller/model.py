@@ -255,7 +255,9 @@ class Controller(nn.Module):
 
     def _weight_columns(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The occupancy embedding's weight as contiguous columns ``[15625, d]`` and their sum ``[d]``,
-        kept until the weight changes (an optimizer step or a load bumps its version)."""
+        kept until the weight changes: an optimizer step, ``load_state_dict`` or any in-place op on
+        the parameter bumps its version; a write through ``weight.data`` does not, so code that
+        writes there must also drop ``_columns_cache``."""
         weight = self.occupancy_embed.weight
         key = (weight.data_ptr(), weight._version, weight.device, weight.dtype)
         cached = getattr(self, "_columns_cache", None)

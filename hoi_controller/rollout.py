@@ -75,8 +75,8 @@ _TORSO = {"spine1", "spine2", "spine3", "neck", "left_hip", "right_hip"}
 BONE_RADII = tuple(0.11 if n in _TORSO else 0.08 if n == "head" else 0.06 for n in BODY_JOINT_NAMES)
 
 
-#: Agents per canonical-occupancy chunk: each holds ``(25 m + 1)^3`` int64 lookups (132k at 4 cm,
-#: 1 MB) per agent; on a GPU larger chunks mean fewer kernel launches per step.
+#: Agents per canonical-occupancy chunk: each holds up to ``(25 m + 1)^3`` lookups (132k at 4 cm,
+#: 1 MB of int64 indices) per agent; on a GPU larger chunks mean fewer kernel launches per step.
 OCCUPANCY_CHUNK = {"cpu": 32, "cuda": 512}
 
 
@@ -116,7 +116,10 @@ def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints:
     flat = padded_index(ijk, shapes, volumes.starts[volume_index][:, None])  # [N, P]
     solid = volumes.solid[flat]
     count = torch.zeros(joints.shape[0], dtype=torch.int64, device=joints.device)
-    rows = solid.any(dim=1).nonzero().flatten()  # most bodies touch nothing: sort only the others
+    if joints.device.type == "cpu":  # most bodies touch nothing: sort only the others
+        rows = solid.any(dim=1).nonzero().flatten()
+    else:  # on a GPU sort them all rather than wait for the count of those that touch
+        rows = torch.arange(joints.shape[0], device=joints.device)
     if rows.numel():
         flat = torch.where(solid[rows], flat[rows], torch.full_like(flat[rows], -1)).sort(dim=1).values
         distinct = torch.ones_like(flat, dtype=torch.bool)

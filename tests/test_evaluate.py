@@ -189,7 +189,7 @@ def test_baseline_rows_roll_out_like_the_model_and_resume_per_row(demo_store, ti
     ("model=x.pt", "built-in rows"), ("GT=x.pt", "built-in rows"),
     ("a=no-such-zoo-model", "--baseline a=no-such-zoo-model: no-such-zoo-model: no such checkpoint"),
     ("a={text}", "not a readable"), ("a={layout}", "feature layout"),
-    ("twice", "given more than once"),
+    ("twice", "given more than once"), ("w/o {{x}}=x.pt", "markup"), ("cost $x$=x.pt", "markup"),
 ])
 def test_bad_baseline_values_are_refused_before_any_work(tmp_path, value, message):
     from safetensors.torch import save_file

@@ -336,6 +336,11 @@ def test_ablation_entries_are_registered_listed_and_validated(private_zoo, weigh
                                            r"model\.use_occupancy false, got true"):
         zoo.entry("main")
     registry["models"]["blind"]["config"]["model"]["use_occupancy"] = False
+    registry["models"]["blind"]["ablation"] = ["w/o occupancy"]  # not a label at all: an error, not a crash
+    private_zoo.write_text(json.dumps(registry))
+    with pytest.raises(zoo.ZooError, match=r"field 'ablation' must be one of"):
+        zoo.names()
+    registry["models"]["blind"]["ablation"] = "w/o occupancy"
     registry["models"]["main"]["config"]["model"]["use_occupancy"] = False  # the target has none to remove
     private_zoo.write_text(json.dumps(registry))
     with pytest.raises(zoo.ZooError, match=r"needs 'main''s config model\.use_occupancy true, got false"):

@@ -105,7 +105,7 @@ def _check_ablation(where: str, name: str, item: dict, models: dict) -> None:
     if target is None or label is None:
         raise ZooError(f"{where}: fields 'ablation_of' and 'ablation' go together (got only "
                        f"{'ablation' if target is None else 'ablation_of'!r})")
-    if label not in ABLATIONS:
+    if not isinstance(label, str) or label not in ABLATIONS:
         raise ZooError(f"{where}: field 'ablation' must be one of {', '.join(map(repr, ABLATIONS))}, got {label!r}")
     if not isinstance(target, str) or target == name or target not in models:
         raise ZooError(f"{where}: field 'ablation_of' must name another model of the zoo, got {target!r} "

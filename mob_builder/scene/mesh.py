@@ -35,6 +35,9 @@ MAX_EXTENT_M = 1000.0
 MAX_FACES = 20_000_000
 #: Faces probed per closed part with non-manifold or inconsistent edges (its largest; :func:`check_manifold`).
 PROBE_FACES = 256
+#: Such closed parts probed per mesh (the largest by area); the rest count as arbitrary, so a
+#: file of many small broken parts costs at most this many winding-number calls.
+MAX_PROBED_PARTS = 256
 #: Largest share of a mesh's surface area that arbitrary parts may hold (:func:`check_manifold`):
 #: beyond it little of the mesh would fill reliably. (SAMP's straight chair: its seat, 50 %.)
 MAX_ARBITRARY = 0.75
@@ -210,7 +213,8 @@ def check_manifold(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, co
       in front of and just behind the centroids of its :data:`PROBE_FACES` largest faces (1e-4
       of the part's diagonal away); a face bounds a solid cleanly when both probes lie within
       :data:`NEAR_INTEGER` of an integer. A part where less than half of the probed area does
-      is **arbitrary**: faces that disagree cancel, and its fill may be hollow or partial;
+      is **arbitrary**: faces that disagree cancel, and its fill may be hollow or partial. Only
+      the :data:`MAX_PROBED_PARTS` largest such parts are probed; any others count as arbitrary;
     * when arbitrary parts hold more than :data:`MAX_ARBITRARY` of the mesh's surface area, the
       mesh is refused (:class:`SceneMeshError` naming ``where``, the edge counts and what to do);
     * otherwise ONE warning line naming ``where``, the counts and the arbitrary parts is logged
@@ -240,8 +244,16 @@ def check_manifold(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, co
     cross = np.cross(b - a, c - a)
     area = np.linalg.norm(cross, axis=1)
     arbitrary, arbitrary_area = [], 0.0
-    for p in np.nonzero(suspect & (open_edges == 0))[0]:
-        rows = np.nonzero(part == p)[0]
+    order = np.argsort(part, kind="stable")  # faces grouped by part once (not one scan per part)
+    bounds = np.searchsorted(part[order], np.arange(count + 1))
+    part_area = np.bincount(part, weights=area, minlength=count)
+    closed = np.nonzero(suspect & (open_edges == 0))[0]
+    closed = closed[np.argsort(-part_area[closed], kind="stable")]
+    for p in closed[MAX_PROBED_PARTS:]:  # beyond the largest ones, unprobed: counted as arbitrary
+        arbitrary.append(int(p))
+        arbitrary_area += float(part_area[p])
+    for p in closed[:MAX_PROBED_PARTS]:
+        rows = order[bounds[p]:bounds[p + 1]]
         used, local = np.unique(faces[rows], return_inverse=True)
         local = local.reshape(-1, 3).astype(np.int64)
         points = vertices[used]
@@ -254,7 +266,7 @@ def check_manifold(vertices: np.ndarray, faces: np.ndarray, part: np.ndarray, co
         clean = (np.abs(winding - np.round(winding)) <= NEAR_INTEGER).reshape(2, -1).all(0)
         if area[probed][clean].sum() < 0.5 * area[probed].sum():
             arbitrary.append(int(p))
-            arbitrary_area += float(area[rows].sum())
+            arbitrary_area += float(part_area[p])
     what = []
     if non_manifold.sum():
         what.append(f"{int(non_manifold.sum()):,} non-manifold edges (used by more than two faces)")
