@@ -9,14 +9,28 @@
   ``walk_corpus``), ``walk_store`` (the same with windows and statistics), ``split_store``
   (6 mirrored walks with a test split), ``demo_store`` (4 demo motions with windows).
   ``store_copy`` is a private, writable copy of ``walk_store``.
+
+The suite runs on two pytest-xdist workers (``-n 2`` in pyproject's addopts; ``-n 0`` runs it in
+one process). So that they do not fight over the cores each process (and every subprocess a test
+starts) uses one torch/OpenMP thread, the shared stores are built once per run by whichever worker
+asks first (the other waits on a file lock and reuses them), and a test marked ``alone`` (one that
+measures real time) runs while no other worker runs a test.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-import pytest
+# before torch is imported anywhere: one intra-op thread per process (2 workers on 2 cores; a thread
+# pool per worker would oversubscribe the machine and make every tensor op wait on the other worker)
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import fcntl  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -28,6 +42,76 @@ def require_shared() -> Path:
             pytest.fail(f"MOB_REQUIRE_SHARED=1 but {SHARED} is missing")
         pytest.skip(f"{SHARED} not present")
     return SHARED
+
+
+def pytest_configure(config):
+    import sys
+
+    if "torch" in sys.modules:  # imported before this file (a plugin): the variable came too late
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+def _run_root(tmp_path_factory) -> Path | None:
+    """The folder all xdist workers of this run share (None without xdist)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return None
+    return tmp_path_factory.getbasetemp().parent
+
+
+@contextmanager
+def _flock(path: Path, mode: int):
+    with open(path, "a+") as handle:
+        fcntl.flock(handle, mode)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+@pytest.fixture(autouse=True)
+def _alone_or_together(request, tmp_path_factory):
+    """Under xdist, a test marked ``alone`` waits for the other worker's running test to end and
+    keeps it from starting another until it is done; other tests run side by side.
+
+    Two locks: every test holds ``run`` shared while it runs; an ``alone`` test takes ``gate``
+    exclusively first (so no new test slips in while it waits) and then ``run`` exclusively."""
+    root = _run_root(tmp_path_factory)
+    if root is None:
+        yield
+        return
+    gate, run = root / "alone.gate.lock", root / "alone.run.lock"
+    if request.node.get_closest_marker("alone"):
+        with _flock(gate, fcntl.LOCK_EX), _flock(run, fcntl.LOCK_EX):
+            yield
+    else:
+        with _flock(gate, fcntl.LOCK_SH):
+            handle = open(run, "a+")
+            fcntl.flock(handle, fcntl.LOCK_SH)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+            handle.close()
+
+
+def _built_once(tmp_path_factory, name: str, build) -> Path:
+    """``build(folder)`` into a fresh folder and return it; under xdist the first worker to ask
+    builds it in the run's shared folder (holding a lock) and the others reuse it."""
+    root = _run_root(tmp_path_factory)
+    if root is None:
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    folder = root / f"shared-{name}"
+    with _flock(root / f"shared-{name}.lock", fcntl.LOCK_EX):
+        if not (folder / ".built").is_file():
+            import shutil
+
+            shutil.rmtree(folder, ignore_errors=True)  # a half-built one (its builder failed)
+            folder.mkdir()
+            build(folder)
+            (folder / ".built").touch()
+    return folder
 
 
 @pytest.fixture(scope="session")
@@ -80,7 +164,9 @@ def walk_corpus(tmp_path_factory) -> Path:
     """The AMASS-format folder of the shared walks (:data:`WALK_RATES`, :data:`WALK_FRAMES`)."""
     from tests.factories import walk_corpus as write
 
-    return write(tmp_path_factory.mktemp("walk-corpus") / "amass", len(WALK_RATES), WALK_FRAMES, fps=WALK_RATES)
+    folder = _built_once(tmp_path_factory, "walk-corpus",
+                         lambda d: write(d / "amass", len(WALK_RATES), WALK_FRAMES, fps=WALK_RATES))
+    return folder / "amass"
 
 
 @pytest.fixture(scope="session")
@@ -88,9 +174,9 @@ def bare_store(walk_corpus, tmp_path_factory):
     """The shared walks ingested one per shard (3 shards, one sequence each), without windows."""
     from tests.factories import build_store
 
-    out = build_store(walk_corpus, tmp_path_factory.mktemp("bare") / "mob.zarr", len(WALK_RATES), windows=False,
-                      shard_size=1)
-    yield from _unchanged(out)
+    folder = _built_once(tmp_path_factory, "bare", lambda d: build_store(walk_corpus, d / "mob.zarr", len(WALK_RATES),
+                                                                          windows=False, shard_size=1))
+    yield from _unchanged(folder / "mob.zarr")
 
 
 @pytest.fixture(scope="session")
@@ -100,10 +186,11 @@ def walk_store(bare_store, tmp_path_factory):
 
     from pipeline.windows import build_windows
 
-    out = tmp_path_factory.mktemp("walk") / "mob.zarr"
-    shutil.copytree(bare_store, out)
-    build_windows(str(out), workers=0, progress=False)
-    yield from _unchanged(out)
+    def build(folder: Path):
+        shutil.copytree(bare_store, folder / "mob.zarr")
+        build_windows(str(folder / "mob.zarr"), workers=0, progress=False)
+
+    yield from _unchanged(_built_once(tmp_path_factory, "walk", build) / "mob.zarr")
 
 
 @pytest.fixture
@@ -121,10 +208,13 @@ def split_store(tmp_path_factory):
     """Six 3 s walks at 30 fps, mirrored, one shard each, ``test_fraction=0.3``, with windows: the
     loader's split and mirroring tests need mirrored copies and a test split, which
     :func:`walk_store` does not have."""
-    from tests.factories import walk_store as build
+    from tests.factories import build_store, walk_corpus
 
-    out = build(tmp_path_factory, 6, 90, shard_size=1, test_fraction=0.3, mirror=True)
-    yield from _unchanged(out)
+    def build(folder: Path):
+        corpus = walk_corpus(folder / "corpus" / "amass", 6, 90)
+        build_store(corpus, folder / "mob.zarr", 6, shard_size=1, test_fraction=0.3, mirror=True)
+
+    yield from _unchanged(_built_once(tmp_path_factory, "split", build) / "mob.zarr")
 
 
 @pytest.fixture(scope="session")
@@ -135,11 +225,12 @@ def demo_store(tmp_path_factory):
     from pipeline.ingest import ingest
     from pipeline.windows import build_windows
 
-    root = tmp_path_factory.mktemp("demo")
-    write_demo_corpus(root / "demo", n=4, seed=0)
-    ingest(root / "demo", root / "mob.zarr", "amass", workers=0, progress=False)
-    build_windows(str(root / "mob.zarr"), workers=0, progress=False)
-    yield from _unchanged(root / "mob.zarr")
+    def build(root: Path):
+        write_demo_corpus(root / "demo", n=4, seed=0)
+        ingest(root / "demo", root / "mob.zarr", "amass", workers=0, progress=False)
+        build_windows(str(root / "mob.zarr"), workers=0, progress=False)
+
+    yield from _unchanged(_built_once(tmp_path_factory, "demo", build) / "mob.zarr")
 
 
 @pytest.fixture(scope="session")
@@ -149,7 +240,11 @@ def tiny_checkpoint(demo_store, tmp_path_factory) -> Path:
     from hoi_controller.config import load_config
     from hoi_controller.train import RunOptions, train
 
-    config = load_config(None, ["train.batch_size=16", "train.num_workers=0"], preset="tiny")
-    out = train(config, RunOptions(stores=[str(demo_store)], out=tmp_path_factory.mktemp("tiny-run"), max_steps=3,
-                                   progress=False, tensorboard=False))
-    return Path(out["checkpoint"])
+    def build(folder: Path):
+        config = load_config(None, ["train.batch_size=16", "train.num_workers=0"], preset="tiny")
+        out = train(config, RunOptions(stores=[str(demo_store)], out=folder / "run", max_steps=3, progress=False,
+                                       tensorboard=False))
+        (folder / "checkpoint.txt").write_text(str(Path(out["checkpoint"]).relative_to(folder)))
+
+    folder = _built_once(tmp_path_factory, "tiny-run", build)
+    return folder / (folder / "checkpoint.txt").read_text()

@@ -108,6 +108,7 @@ async def _soak(address: str, metrics) -> dict:
     return record
 
 
+@pytest.mark.alone  # real time: a test on the other xdist worker would take the core the ticks need
 def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is_dropped(checkpoint):
     # small send buffers and a 2 s stall limit: the drop shows within the run even at a low frame rate
     limits = ServeLimits(max_agents_per_session=STALLED_AGENTS, max_sessions=SESSIONS + 2, max_agents=1024,
