@@ -48,4 +48,8 @@ class LinearBlendSkin:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             flat = self._mixing @ stacked  # [V, t*3]
-        return flat.reshape(self.num_vertices, frames, 3).permute(1, 0, 2).contiguous().numpy()
+        # [V, (t, a)] -> [t, V, a] in two copies: a plain 2-D transpose, then [t, a, V] -> [t, V, a] one
+        # frame at a time. The one-step permute gathers 12-byte runs at a stride of the whole frame
+        # axis and was most of posing's time (3x slower for 24k vertices x 300 frames on CPU).
+        by_frame = flat.t().contiguous().reshape(frames, 3, self.num_vertices)  # [t, a, V]
+        return by_frame.transpose(1, 2).contiguous().numpy()
