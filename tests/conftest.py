@@ -51,6 +51,20 @@ def pytest_configure(config):
         sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
+def pytest_collection_modifyitems(config, items):
+    """Files holding a ``slow`` test first, files holding an ``alone`` test last, the rest in
+    collection order between: xdist (``--dist loadfile --no-loadscope-reorder``) hands files out in
+    this order, so the long ones start while the other worker still has short files to run beside
+    them, and an ``alone`` test does not wait for a long test on the other worker."""
+    rank: dict = {}
+    for item in items:
+        marks = {m.name for m in item.iter_markers()}
+        rank[item.path] = min(rank.get(item.path, 1), 0 if "slow" in marks else 1)
+        if "alone" in marks:
+            rank[item.path] = 2
+    items.sort(key=lambda item: rank[item.path])
+
+
 def _run_root(tmp_path_factory) -> Path | None:
     """The folder all xdist workers of this run share (None without xdist)."""
     if not os.environ.get("PYTEST_XDIST_WORKER"):

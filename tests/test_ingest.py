@@ -107,9 +107,9 @@ def committed(out):
 @pytest.mark.slow
 def test_killed_build_resumes_without_duplicates(tmp_path):
     root = tmp_path / "amass"
-    count = 8
+    count = 6  # killed once 2 are committed: 4 left to resume (1.5 s walks; the length is not the point)
     for i in range(count):
-        amass_npz(root / f"S{i % 2}" / f"m{i}_poses.npz", num_frames=240, fps=120.0, seed=i, walk=0.5 + 0.1 * i)
+        amass_npz(root / f"S{i % 2}" / f"m{i}_poses.npz", num_frames=180, fps=120.0, seed=i, walk=0.5 + 0.1 * i)
     out = tmp_path / "mob.zarr"
     cmd = [sys.executable, "-m", "pipeline.cli", "ingest", str(root), "--out", str(out), "--workers", "1",
            "--shard-size", "1", "--no-progress"]

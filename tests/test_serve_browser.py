@@ -42,6 +42,7 @@ def changed(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(a.astype(int) - b.astype(int)).sum(axis=-1) > 40
 
 
+@pytest.mark.slow
 def test_the_page_shows_the_scene_and_an_agent_that_moves_after_a_goal_click(chromium, checkpoint):
     app = build_server(str(checkpoint))
     with running_server(app) as (address, _), Browser(chromium, 800, 600) as page:
