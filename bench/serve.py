@@ -142,7 +142,7 @@ def main() -> None:
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
     if args.store is None:
-        from bench.train_step import demo_store
+        from train_step import demo_store  # bench/ is on sys.path when this file runs as a script
 
         args.store = demo_store(Path(tempfile.mkdtemp(prefix="mob-serve-bench-")))
     policy = fresh_policy(args.config, args.store, device)
