@@ -113,11 +113,18 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
     # small send buffers and a 2 s stall limit: the drop shows within the run even at a low frame rate
     limits = ServeLimits(max_agents_per_session=STALLED_AGENTS, max_sessions=SESSIONS + 2, max_agents=1024,
                          send_buffer_bytes=64 << 10, stall_seconds=2.0)
+    import torch
+
     app = build_server(str(checkpoint), limits=limits)
     metrics = app.state.manager.ticker.metrics
-    with running_server(app) as (address, _):
-        record = asyncio.run(_soak(address, metrics))
-        latencies = list(metrics.latencies)[record["latencies"]:]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(os.cpu_count() or 1)  # alone on the machine: the engine may use every core, as hoi-serve does
+    try:
+        with running_server(app) as (address, _):
+            record = asyncio.run(_soak(address, metrics))
+            latencies = list(metrics.latencies)[record["latencies"]:]
+    finally:
+        torch.set_num_threads(threads)
     import numpy as np
 
     p50, p99 = np.percentile(latencies, 50) * 1e3, np.percentile(latencies, 99) * 1e3

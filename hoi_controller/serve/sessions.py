@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from typing import Awaitable, Callable
 
 import numpy as np
+import orjson
 import torch
 
 from hoi_controller.serve.protocol import (
@@ -69,20 +70,24 @@ class ServeLimits:
         return Limits(**asdict(self))
 
 
-def _round(x: np.ndarray) -> list:
-    return np.round(x.astype(np.float64), 5).tolist()
-
-
 def encode_frame(tick: int, t: float, arrays: StepArrays, rows: np.ndarray) -> str:
-    """The ``frame`` message (JSON text) of the agents at ``rows`` of one step."""
+    """The ``frame`` message (JSON text) of the agents at ``rows`` of one step.
+
+    Numbers are rounded to 5 decimals (10 µm, 1e-5 rad) and written by orjson straight from the
+    numpy arrays: the fan-out of a tick of 128 agents is one of the costs every tick pays on the
+    event loop, and the standard library's encoder spends most of it making a Python float per number.
+    """
+    def rounded(x: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(np.round(x[rows].astype(np.float64), 5))
+
+    trans, joints, poses = rounded(arrays.trans), rounded(arrays.joints), rounded(arrays.poses)
     agents = [{"id": int(i), "trans": tr, "joints": jo, "poses": po, "reached": bool(re), "done": bool(do),
                "goal_distance": round(float(gd), 5), "penetration": int(pe)}
               for i, tr, jo, po, re, do, gd, pe in zip(
-                  arrays.ids[rows].tolist(), _round(arrays.trans[rows]), _round(arrays.joints[rows]),
-                  _round(arrays.poses[rows]), arrays.reached[rows], arrays.done[rows], arrays.goal_distance[rows],
-                  arrays.penetration[rows])]
-    return json.dumps({"type": "frame", "tick": int(tick), "t": round(float(t), 4), "agents": agents},
-                      separators=(",", ":"))
+                  arrays.ids[rows].tolist(), trans, joints, poses, arrays.reached[rows], arrays.done[rows],
+                  arrays.goal_distance[rows], arrays.penetration[rows])]
+    return orjson.dumps({"type": "frame", "tick": int(tick), "t": round(float(t), 4), "agents": agents},
+                        option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
 
 def _dump(message: dict) -> str:
