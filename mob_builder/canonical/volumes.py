@@ -316,7 +316,7 @@ class SceneVolumes:
         i, j = padded_ij(ixy[..., 0], ixy[..., 1], shapes[:, None, None, :])
         heights = padded_height(iz, shapes[:, 2:3])  # [b, L] padded, on the border outside
         self._lookups += i.numel() * iz.shape[1]
-        if self._words is None and self._lookups < BUILD_AFTER * self._column_count() * (int(self.shapes[:, 2].max()) + 2):
+        if self._words is None and self._lookups < BUILD_AFTER * self.solid.numel():
             return self._lattice_points(volume_index, i, j, heights, m, cells)
         words = self.column_words
         rows = self.column_starts[volume_index][:, None, None] + i * (shapes[:, None, None, 1] + 2) + j
@@ -343,10 +343,6 @@ class SceneVolumes:
         for axis in (1, 2, 3):  # the OR of each (m+1)^3 block, as a max over uint8 (faster than bool any)
             block = block.unfold(axis, m + 1, m).amax(dim=-1)
         return block.view(torch.bool)
-
-    def _column_count(self) -> int:
-        padded = self.shapes + 2
-        return int((padded[:, 0] * padded[:, 1]).sum())
 
     def column_counts(self, volume_index: torch.Tensor, ixy: torch.Tensor, k_low: torch.Tensor,
                       k_high: torch.Tensor) -> torch.Tensor:
