@@ -30,7 +30,7 @@ from hoi_controller.data import load_stats
 from hoi_controller.model import Controller
 from hoi_controller.policy import Policy
 from hoi_controller.rollout import RolloutEngine, standing_start
-from hoi_controller.serve.app import create_app, listening_socket
+from hoi_controller.serve.app import create_app, listening_socket, uvicorn_config
 from hoi_controller.serve.scenes import SceneCatalog, floor_scene
 from hoi_controller.serve.sessions import ServeLimits, SessionManager
 from hoi_controller.serve.ticker import TICK_HZ, Backend, Ticker
@@ -113,7 +113,7 @@ def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> 
     manager = SessionManager(ticker, SceneCatalog(), limits)
     sock = listening_socket("127.0.0.1", 0, limits.send_buffer_bytes)
     port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(create_app(manager), log_level="warning", ws_ping_interval=None))
+    server = uvicorn.Server(uvicorn_config(create_app(manager), limits, ws_ping_interval=None))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     while not server.started:

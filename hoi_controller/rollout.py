@@ -75,9 +75,10 @@ _TORSO = {"spine1", "spine2", "spine3", "neck", "left_hip", "right_hip"}
 BONE_RADII = tuple(0.11 if n in _TORSO else 0.08 if n == "head" else 0.06 for n in BODY_JOINT_NAMES)
 
 
-#: Agents per canonical-occupancy chunk: each holds up to ``(25 m + 1)^3`` lookups (132k at 4 cm,
-#: 1 MB of int64 indices) per agent; on a GPU larger chunks mean fewer kernel launches per step.
-OCCUPANCY_CHUNK = {"cpu": 32, "cuda": 512}
+#: Agents per canonical-occupancy chunk: each holds ``(25 m + 1)^2`` column words and its 25^3
+#: cells (about 0.25 MB at 4 cm; the point lookups before a volume's words exist go 32 agents at
+#: a time, ``POINT_CHUNK``); fewer, larger chunks mean fewer small ops (CPU) or kernel launches.
+OCCUPANCY_CHUNK = {"cpu": 256, "cuda": 512}
 
 
 #: Most test points per canonical cell edge, ``ceil(CELL_SIZE / unit)``, the engine accepts: the
@@ -114,18 +115,11 @@ def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints:
     ijk = volumes.voxel_index(volume_index, points)
     shapes = volumes.shapes[volume_index][:, None, :]
     flat = padded_index(ijk, shapes, volumes.starts[volume_index][:, None])  # [N, P]
-    solid = volumes.solid[flat]
-    count = torch.zeros(joints.shape[0], dtype=torch.int64, device=joints.device)
-    if joints.device.type == "cpu":  # most bodies touch nothing: sort only the others
-        rows = solid.any(dim=1).nonzero().flatten()
-    else:  # on a GPU sort them all rather than wait for the count of those that touch
-        rows = torch.arange(joints.shape[0], device=joints.device)
-    if rows.numel():
-        flat = torch.where(solid[rows], flat[rows], torch.full_like(flat[rows], -1)).sort(dim=1).values
-        distinct = torch.ones_like(flat, dtype=torch.bool)
-        distinct[:, 1:] = flat[:, 1:] != flat[:, :-1]
-        count[rows] = (distinct & (flat >= 0)).sum(dim=1)
-    return count
+    rows, columns = volumes.solid[flat].nonzero(as_tuple=True)  # the few points in solid
+    # a padded voxel's flat index is unique across the batch: (body, voxel) pairs as one key
+    keys = rows * volumes.solid.numel() + flat[rows, columns]
+    bodies = torch.unique(keys) // volumes.solid.numel()
+    return torch.bincount(bodies, minlength=joints.shape[0])
 
 
 def _concat(volumes: list[SceneVolumes]) -> SceneVolumes:

@@ -16,14 +16,14 @@ import uvicorn
 def running_server(app, ws_max_size: int = 16 << 20):
     """Serve ``app`` on 127.0.0.1 at a free port in a thread, as ``hoi-serve`` does (its listening
     socket, its send buffer size); yields ``(host:port, server)``."""
-    from hoi_controller.serve.app import listening_socket
+    from hoi_controller.serve.app import listening_socket, uvicorn_config
     from hoi_controller.serve.sessions import ServeLimits
 
     manager = getattr(app.state, "manager", None)
     limits = manager.limits if manager is not None else ServeLimits()
     sock = listening_socket("127.0.0.1", 0, limits.send_buffer_bytes)
     port = sock.getsockname()[1]
-    config = uvicorn.Config(app, log_level="warning", ws_max_size=ws_max_size, lifespan="on", ws_ping_interval=None)
+    config = uvicorn_config(app, limits, ws_max_size=ws_max_size, lifespan="on", ws_ping_interval=None)
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()

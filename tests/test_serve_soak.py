@@ -1,26 +1,27 @@
 """``hoi-serve`` acceptance on loopback: 32 concurrent sessions of 4 agents for 30 s with no missed
 tick, while a client that stops reading is dropped and the others keep their rate.
 
-One test (it is long: 30 s of serving) that prints the step latency p50 / p99. The stalled client
-is a real one: a socket with a small receive buffer whose owner never reads, so the server's
-writes to it back up until it is dropped (send queue full, or one send blocked for
-``stall_seconds``).
-
-No missed tick is asserted where the engine itself keeps up (every step under a tick); a tick
-missed because ``RolloutEngine.step()`` on 128 agents takes longer than 100 ms on this machine is
-the controller's speed (``bench/serve.py`` measures it) and is printed, with how many misses the
-engine's own overruns explain.
+One test (it is long: 30 s of serving) that prints the step latency p50 / p99 / max. The server
+runs here (its metrics are read directly); the clients run in a process of their own
+(:mod:`tests.soak_clients`), as a game engine or a web page would, so that their frame parsing
+does not hold this process's GIL. The stalled client is a real one: a socket with a small receive
+buffer whose owner never reads, so the server's writes to it back up until it is dropped (send
+queue full, or one send blocked for ``stall_seconds``). No tick may be missed while the 128
+agents are served, and every session must get every step's frame.
 """
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
-import socket
-import time
+import select
+import subprocess
+import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from hoi_controller.serve.cli import build_server
 from hoi_controller.serve.sessions import ServeLimits
@@ -29,7 +30,7 @@ from tests.serve_support import running_server
 SESSIONS = int(os.environ.get("MOB_SERVE_SOAK_SESSIONS", "32"))
 AGENTS = int(os.environ.get("MOB_SERVE_SOAK_AGENTS", "4"))
 SECONDS = float(os.environ.get("MOB_SERVE_SOAK_SECONDS", "30"))
-STALLED_AGENTS = 16
+STALLED_AGENTS = 4
 
 
 @pytest.fixture(scope="module")
@@ -40,72 +41,10 @@ def checkpoint(demo_store, tmp_path_factory):
     return save_policy(tmp_path_factory.mktemp("soak-policy") / "tiny.pt", load_stats([str(demo_store)]))
 
 
-async def _session(address: str, index: int, agents: int, record: dict, stop: asyncio.Event, stall: bool = False):
-    from websockets.asyncio.client import connect
-
-    sock = None
-    if stall:  # tiny kernel buffers, and the client library reads at most one frame ahead
-        sock = socket.socket()
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        host, port = address.split(":")
-        sock.connect((host, int(port)))
-    async with connect(f"ws://{address}/ws", sock=sock, max_size=None, max_queue=1 if stall else 64,
-                       open_timeout=120, close_timeout=5) as ws:
-        async def ask(message: dict) -> dict:
-            await ws.send(json.dumps(message))
-            while True:
-                reply = json.loads(await ws.recv())
-                if reply["type"] != "frame":
-                    assert reply["type"] != "error", reply
-                    return reply
-
-        await ask({"type": "hello", "version": 1})
-        await ask({"type": "scene", "preset": "floor"})
-        x, y = index % 8 - 3.5, index // 8 - 2.0
-        await ask({"type": "add_agents", "agents": [
-            {"position": [x + 0.25 * k, y, 0.0], "heading": 0.0} for k in range(agents)]})
-        if stall:
-            record["stalled_at"] = time.monotonic()
-            await stop.wait()  # never reads until the end, then drains what was buffered (if not dropped: 20 s)
-            try:
-                end = time.monotonic() + 20
-                while time.monotonic() < end:
-                    await asyncio.wait_for(ws.recv(), 10)
-            except Exception:
-                pass
-            record["close"] = (ws.close_code, ws.close_reason)
-            return
-        record.setdefault("ready", []).append(index)
-        ticks = record.setdefault(index, [])
-        while not stop.is_set():
-            try:
-                text = await asyncio.wait_for(ws.recv(), 1.0)
-            except asyncio.TimeoutError:
-                continue
-            if text.startswith('{"type":"frame"'):
-                ticks.append((time.monotonic(), json.loads(text)["tick"]))
-
-
-async def _soak(address: str, metrics) -> dict:
-    record: dict = {}
-    stop = asyncio.Event()
-    tasks = [asyncio.create_task(_session(address, i, AGENTS, record, stop)) for i in range(SESSIONS)]
-    deadline = time.monotonic() + 300
-    while len(record.get("ready", ())) < SESSIONS and time.monotonic() < deadline:
-        await asyncio.sleep(0.05)
-    assert len(record.get("ready", ())) == SESSIONS, "the sessions could not all start"
-    record["missed"], record["engine"] = metrics.missed_ticks, metrics.missed_ticks_engine
-    record["latencies"] = len(metrics.latencies)
-    record["start"], record["first_step"] = time.monotonic(), metrics.steps
-    tasks.append(asyncio.create_task(_session(address, SESSIONS, STALLED_AGENTS, record, stop, stall=True)))
-    await asyncio.sleep(SECONDS)
-    record["end"], record["steps"] = time.monotonic(), metrics.steps - record["first_step"]
-    record["missed"] = metrics.missed_ticks - record["missed"]
-    record["engine"] = metrics.missed_ticks_engine - record["engine"]
-    record["dropped"] = metrics.dropped_clients
-    stop.set()
-    await asyncio.gather(*tasks)
-    return record
+def _line(process, timeout: float) -> str:
+    """The clients' next line of output (bounded wait; the process's end is an empty line)."""
+    ready, _, _ = select.select([process.stdout], [], [], timeout)
+    return process.stdout.readline().strip() if ready else ""
 
 
 @pytest.mark.alone  # real time: a test on the other xdist worker would take the core the ticks need
@@ -113,32 +52,39 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
     # small send buffers and a 2 s stall limit: the drop shows within the run even at a low frame rate
     limits = ServeLimits(max_agents_per_session=STALLED_AGENTS, max_sessions=SESSIONS + 2, max_agents=1024,
                          send_buffer_bytes=64 << 10, stall_seconds=2.0)
-    import torch
-
     app = build_server(str(checkpoint), limits=limits)
     metrics = app.state.manager.ticker.metrics
     threads = torch.get_num_threads()
     torch.set_num_threads(os.cpu_count() or 1)  # alone on the machine: the engine may use every core, as hoi-serve does
+    root = Path(__file__).resolve().parent.parent
     try:
         with running_server(app) as (address, _):
-            record = asyncio.run(_soak(address, metrics))
-            latencies = list(metrics.latencies)[record["latencies"]:]
+            process = subprocess.Popen([sys.executable, "-m", "tests.soak_clients", address, str(SESSIONS), str(AGENTS),
+                                        str(SECONDS), str(STALLED_AGENTS)], cwd=root, stdout=subprocess.PIPE, text=True)
+            try:
+                assert _line(process, 300) == "ready", "the sessions could not all start"
+                first = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps, len(metrics.latencies))
+                assert _line(process, SECONDS + 60) == "end"
+                last = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps)
+                latencies = list(metrics.latencies)[first[3]:]
+                record = json.loads(_line(process, 120) or "{}")
+            finally:
+                process.kill()
+                process.wait()
     finally:
         torch.set_num_threads(threads)
-    import numpy as np
-
+    missed, engine, steps = (b - a for a, b in zip(first, last))
+    assert not record.get("errors"), record.get("errors")
     p50, p99 = np.percentile(latencies, 50) * 1e3, np.percentile(latencies, 99) * 1e3
-    period = 1.0 / 10.0
-    print(f"\n{SESSIONS} sessions x {AGENTS} agents (+1 stalled x {STALLED_AGENTS}) for {SECONDS:.0f} s: "
-          f"{record['steps']} steps, step latency p50 {p50:.1f} ms p99 {p99:.1f} ms, missed ticks {record['missed']} "
-          f"({record['engine']} while the engine's own step overran the tick), dropped clients {record['dropped']}")
-    assert record["close"][0] == 1008 and "too slow" in record["close"][1], record.get("close")
-    assert record["dropped"] == 1
-    window = [record["start"], record["end"]]
+    print(f"\n{SESSIONS} sessions x {AGENTS} agents (+1 stalled x {STALLED_AGENTS}) for {SECONDS:.0f} s: {steps} steps, "
+          f"step latency p50 {p50:.1f} ms p99 {p99:.1f} ms max {max(latencies) * 1e3:.1f} ms, missed ticks {missed} "
+          f"({engine} while the engine's own step overran the tick), dropped clients {metrics.dropped_clients}")
+    close = record.get("close") or [None, ""]
+    assert close[0] == 1008 and "too slow" in close[1], close
+    assert metrics.dropped_clients == 1
     for i in range(SESSIONS):  # every session got every step's frame, the stalled one notwithstanding
-        got = [tick for t, tick in record[i] if window[0] <= t <= window[1]]
-        assert len(got) >= record["steps"] - 2, (i, len(got), record["steps"])
+        got = record["ticks"][str(i)]
+        assert len(got) >= steps - 2, (i, len(got), steps)
         assert len(set(got)) == len(got)
-    if max(latencies) < period:  # the engine keeps up on this machine: no tick may be missed at all
-        assert record["missed"] == 0
-        assert record["steps"] >= 10 * SECONDS - 2
+    assert missed == 0, f"{missed} ticks missed ({engine} by the engine's own overruns)"
+    assert steps >= 10 * SECONDS - 2

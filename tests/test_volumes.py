@@ -188,6 +188,7 @@ def test_lattice_cells_is_the_or_of_each_cells_lattice_points(m, heights, monkey
     iz = start + torch.cumsum(torch.as_tensor(rng.integers(0, 3, (b, n))), dim=1)  # steps of 0, 1 or 2 voxels
     want = _lattice_cells_by_points(volumes, volume_index, ixy, iz, m, cells)
     monkeypatch.setattr(volumes_module, "BUILD_AFTER", 10**9)  # too few lookups: every point looked up
+    monkeypatch.setattr(volumes_module, "POINT_CHUNK", 5)  # ... 5 agents at a time: 12 = 5 + 5 + 2
     got = volumes.lattice_cells(volume_index, ixy, iz, m, cells)
     assert volumes._words is None
     assert got.shape == (b, cells, cells, cells)

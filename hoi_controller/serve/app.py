@@ -66,6 +66,19 @@ def listening_socket(host: str, port: int, send_buffer_bytes: int) -> socket.soc
     return sock
 
 
+def uvicorn_config(app, limits, **overrides):
+    """hoi-serve's uvicorn settings for ``app`` under ``limits`` (``overrides``: any other
+    ``uvicorn.Config`` keyword). WebSocket permessage-deflate is off: compressing every client's
+    frame of every tick took over half of the event loop's time (py-spy, 32 sessions of 4
+    agents), time the tick cannot spare, to save bandwidth that 10 Hz pose frames (about 1.2 kB an
+    agent) do not need."""
+    import uvicorn
+
+    options = dict(log_level="warning", ws_max_size=limits.max_message_bytes + 1024, ws_ping_interval=20.0,
+                   ws_ping_timeout=20.0, ws_per_message_deflate=False)
+    return uvicorn.Config(app, **dict(options, **overrides))
+
+
 def _token_ok(expected: str | None, query: dict, headers) -> bool:
     if not expected:
         return True

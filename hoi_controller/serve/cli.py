@@ -50,12 +50,14 @@ def serve(
     store: Annotated[str | None, typer.Option(help="MOB store whose sequence ids sessions may use as scenes.")] = None,
     token: Annotated[str | None, typer.Option(help="Clients must give this token (?token= or Bearer); "
                                                    "default $MOB_SERVE_TOKEN.")] = None,
+    compress: Annotated[bool, typer.Option(help="Offer WebSocket permessage-deflate (for slow links: it costs "
+                                                "the server CPU on every frame of every client).")] = False,
 ) -> None:
     """Serve the controller: open http://HOST:PORT/ for the viewer; clients speak the JSON protocol
     on ws://HOST:PORT/ws (README "hoi-serve"). Stop with Ctrl-C."""
     import uvicorn
 
-    from hoi_controller.serve.app import check_bind, listening_socket
+    from hoi_controller.serve.app import check_bind, listening_socket, uvicorn_config
     from hoi_controller.serve.sessions import ServeLimits
 
     token = token or os.environ.get("MOB_SERVE_TOKEN") or None
@@ -75,9 +77,7 @@ def serve(
     except OSError as exc:
         _fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}")
     typer.echo(f"hoi-serve: {checkpoint} on {device}; viewer at http://{host}:{port}/")
-    config = uvicorn.Config(app, log_level="warning", ws_max_size=limits.max_message_bytes + 1024,
-                            ws_ping_interval=20.0, ws_ping_timeout=20.0)
-    uvicorn.Server(config).run(sockets=[sock])
+    uvicorn.Server(uvicorn_config(app, limits, ws_per_message_deflate=compress)).run(sockets=[sock])
 
 
 @view_app.command()

@@ -59,8 +59,8 @@ def voxel_index(points, origin, unit, by_reciprocal: bool = False):
     numpy in, numpy out; torch in, torch out (as :func:`grid_coordinates`).
     """
     coordinates = grid_coordinates(points, origin, unit, by_reciprocal)
-    if isinstance(coordinates, torch.Tensor):
-        return torch.floor(coordinates).to(torch.int64)
+    if isinstance(coordinates, torch.Tensor):  # a new tensor: floored in place
+        return coordinates.floor_().to(torch.int64)
     return np.floor(coordinates).astype(np.int64)
 
 
@@ -313,13 +313,17 @@ class SceneVolumes:
         volume read for one step (a dynamic scene at one time) never packs its columns.
         """
         shapes = self.shapes[volume_index]  # [b, 3]
-        i, j = padded_ij(ixy[..., 0], ixy[..., 1], shapes[:, None, None, :])
+        # padded_ij of both axes in one pass: clamped onto the solid border
+        padded = torch.minimum((ixy + 1).clamp_(min=0), shapes[:, None, None, :2] + 1)  # [b, L, L, 2]
+        i, j = padded[..., 0], padded[..., 1]
         heights = padded_height(iz, shapes[:, 2:3])  # [b, L] padded, on the border outside
         self._lookups += i.numel() * iz.shape[1]
         if self._words is None and self._lookups < BUILD_AFTER * self.solid.numel():
-            return self._lattice_points(volume_index, i, j, heights, m, cells)
+            return torch.cat([self._lattice_points(volume_index[a:a + POINT_CHUNK], i[a:a + POINT_CHUNK],
+                                                   j[a:a + POINT_CHUNK], heights[a:a + POINT_CHUNK], m, cells)
+                              for a in range(0, i.shape[0], POINT_CHUNK)])
         words = self.column_words
-        rows = self.column_starts[volume_index][:, None, None] + i * (shapes[:, None, None, 1] + 2) + j
+        rows = (i * (shapes[:, None, None, 1] + 2)).add_(j).add_(self.column_starts[volume_index][:, None, None])
         union, width = words[rows], words.shape[1]  # [b, L, L, W]
         for axis in (1, 2):  # each cell's (m + 1) columns along x, then y (blocks share their ends)
             block = union.narrow(axis, 0, cells * m).unflatten(axis, (cells, m))  # [.., cells, m, ..]
@@ -366,6 +370,8 @@ class SceneVolumes:
         return inside + beyond[:, None]
 
 
+#: agents per batch of lattice_cells' point lookups: (cells m + 1)^3 int64 indices each (1 MB at m = 2)
+POINT_CHUNK = 32
 WORD_BITS = 63  # bits per column word: int64 without its sign bit, so words are plain non-negative sums
 #: lattice_cells looks lattice points up one by one until they add up to BUILD_AFTER times the
 #: batch's (padded) voxels, then builds column_words once and reads columns: building costs about
