@@ -56,7 +56,7 @@ from mob_builder.canonical.features import (
 )
 from mob_builder.canonical.geometry import matrix_to_axis_angle, rot6d_to_matrix
 from mob_builder.canonical.occupancy import CELL_SIZE, canonical_occupancy
-from mob_builder.canonical.volumes import SceneVolumes, padded_index
+from mob_builder.canonical.volumes import SceneVolumes
 from mob_builder.conventions import BODY_JOINT_NAMES, BODY_PARENTS, CONTROLLER_FPS, GOAL_JOINTS
 from mob_builder.errors import MobError
 from mob_builder.scene import Scene
@@ -111,10 +111,7 @@ def body_points(joints: torch.Tensor) -> torch.Tensor:
 def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
     """Distinct solid voxels ``[N]`` int64 of ``volumes`` holding the body points of ``joints [N, 22, 3]``
     (:func:`body_points`; outside a volume counts as solid, as in every lookup)."""
-    points = body_points(joints)
-    ijk = volumes.voxel_index(volume_index, points)
-    shapes = volumes.shapes[volume_index][:, None, :]
-    flat = padded_index(ijk, shapes, volumes.starts[volume_index][:, None])  # [N, P]
+    flat = volumes.padded_flat(volume_index, body_points(joints))  # [N, P]
     rows, columns = volumes.solid[flat].nonzero(as_tuple=True)  # the few points in solid
     # a padded voxel's flat index is unique across the batch: (body, voxel) pairs as one key
     keys = rows * volumes.solid.numel() + flat[rows, columns]

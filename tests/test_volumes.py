@@ -60,6 +60,31 @@ def test_voxel_index_is_one_definition_for_numpy_torch_and_the_lookups():
         np.testing.assert_array_equal(volumes.solid[flat].numpy(), expected)
 
 
+def test_the_int32_lookups_name_the_voxels_voxel_index_names():
+    """clamped_voxel_index and SceneVolumes.padded_flat (canonical occupancy's and the body's many
+    points) agree with voxel_index and padded_index on faces, beside them, far outside (beyond
+    int32 once in voxels) and at NaN (the solid border)."""
+    dense, origins, units = random_volumes()
+    volumes = SceneVolumes.from_dense(dense, origins, units)
+    batches = []
+    for v in range(2):
+        points = points_on_and_near_voxel_faces(origins[v], units[v], dense[v].shape, seed=v + 5)
+        points[:4] = [[1e12, 0, 0], [-1e12, 0, 0], [0, np.nan, 0], [0, 0, np.inf]]
+        batches.append(torch.as_tensor(points))
+        origin, unit = torch.tensor(origins[v], dtype=torch.float64), units[v]
+        want = voxel_index(batches[-1], origin, unit).clamp(-1, 11)  # 11: the longest side of either volume
+        want[2, 1], want[3, 2] = -1, 11  # NaN, inf: the border (voxel_index leaves their voxel undefined)
+        got = volumes_module.clamped_voxel_index(batches[-1].clone(), origin, unit, 11)
+        assert got.dtype == torch.int32
+        assert torch.equal(got.long(), want)
+    points = torch.stack(batches).to(torch.float32)  # [2, P, 3]
+    index = torch.tensor([0, 1])
+    ijk = volumes.voxel_index(index, points)
+    ijk[:, 2, 1], ijk[:, 3, 2] = -1, 10**6  # NaN, inf: the border
+    expected = padded_index(ijk, volumes.shapes[:, None, :], volumes.starts[:, None])
+    assert torch.equal(volumes.padded_flat(index, points).long(), expected)
+
+
 def test_the_voxelizer_marks_the_voxel_that_voxel_index_names():
     """A vertex marks exactly the voxel :func:`voxel_index` gives for it, in the voxelizer's
     float32 by-reciprocal rounding: vertices on voxel faces land where they did in stores built
@@ -196,4 +221,5 @@ def test_lattice_cells_is_the_or_of_each_cells_lattice_points(m, heights, monkey
     monkeypatch.setattr(volumes_module, "BUILD_AFTER", 0)  # enough: column words built, kept and read
     assert torch.equal(volumes.lattice_cells(volume_index, ixy, iz, m, cells), want)
     assert volumes._words is not None
+    assert torch.equal(volumes.lattice_cells(volume_index, ixy.int(), iz, m, cells), want)  # int32 indices
     assert 0 < int(want.sum()) < want.numel()  # both solid and free cells were tested

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from mob_builder.canonical.features import world_from_canonical
-from mob_builder.canonical.volumes import SceneVolumes, unpack_bits, voxel_index
+from mob_builder.canonical.volumes import SceneVolumes, clamped_voxel_index, unpack_bits, voxel_index
 from mob_builder.conventions import BODY_JOINT_NAMES
 
 CELLS = 25
@@ -110,17 +110,20 @@ def canonical_occupancy(volumes: SceneVolumes, volume_index: torch.Tensor, root:
     shift = FORWARD_SHIFT_CELLS * cell_size * (cells / CELLS)
     gx, gy = torch.meshgrid(ticks, ticks + shift, indexing="ij")  # canonical x (right), y (forward)
     lattice_xy = torch.stack([gx, gy], dim=-1)  # [L, L, 2]
+    high = int(volumes.shapes[:, :2].max()) if len(volumes) else 0  # longest volume side (voxels)
     out = []
     for start in range(0, root.shape[0], chunk):
         stop = start + chunk
         vol = volume_index[start:stop]
         r = root[start:stop].to(dtype)
         rot = world_from_canonical(heading[start:stop].to(dtype))[:, :2, :2]  # [b, 2, 2]
-        world_xy = torch.einsum("bij,xyj->bxyi", rot, lattice_xy) + r[:, None, None, :2]  # [b, L, L, 2]
+        # [b, L, L, 2] laid out as [b, 2, L, L]: x and y planes, so that every elementwise op
+        # below broadcasts along contiguous memory (an inner dim of 2 is several times slower)
+        world_xy = (torch.einsum("bij,xyj->bixy", rot, lattice_xy) + r[:, :2, None, None]).permute(0, 2, 3, 1)
         world_z = r[:, 2:3] + ticks[None, :]  # [b, L]
         origin = volumes.origins[vol].to(dtype)
         unit = volumes.units[vol].to(dtype)
-        ixy = voxel_index(world_xy, origin[:, None, None, :2], unit[:, None, None, None])  # [b, L, L, 2]
+        ixy = clamped_voxel_index(world_xy, origin[:, None, None, :2], unit[:, None, None, None], high)  # [b, L, L, 2]
         iz = voxel_index(world_z, origin[:, 2:3], unit[:, None])  # [b, L]
         block = volumes.lattice_cells(vol, ixy, iz, m, cells)  # [b, cells, cells, cells]
         out.append(block.flatten(1))

@@ -64,6 +64,16 @@ def voxel_index(points, origin, unit, by_reciprocal: bool = False):
     return np.floor(coordinates).astype(np.int64)
 
 
+def clamped_voxel_index(points: torch.Tensor, origin, unit, high: int, dtype=torch.int32) -> torch.Tensor:
+    """:func:`voxel_index` clamped into ``[-1, high]``, as ``dtype`` (torch): a point of any
+    volume at most ``high`` voxels long gets its voxel, every other point the solid border a
+    padded lookup would clamp it onto anyway (NaN too), and the indices fit in int32, which halves
+    the memory traffic of the many-point lookups (canonical occupancy, the body's points)."""
+    coordinates = grid_coordinates(points, origin, unit)
+    # clamping onto the integers -1 and high commutes with floor: the same voxels as voxel_index
+    return coordinates.nan_to_num_(nan=-1.0).clamp_(-1.0, float(high)).floor_().to(dtype)
+
+
 def padded_strides(shapes: torch.Tensor) -> torch.Tensor:
     """Element strides ``[..., 3]`` int64 of the padded C-order volumes of unpadded ``shapes [..., 3]``."""
     padded = shapes + 2
@@ -285,6 +295,22 @@ class SceneVolumes:
         unit = self.units[volume_index].reshape(*lead, 1)
         return origin + (ijk.to(torch.float64) + 0.5) * unit
 
+    def padded_flat(self, volume_index: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Flat index ``[B, P]`` into :attr:`solid` of world ``points [B, P, 3]`` (m) of volumes
+        ``volume_index [B]``: ``padded_index(self.voxel_index(...))`` (float64, the solid border
+        outside), computed on x, y, z planes in int32 while the padded volumes fit (many points)."""
+        planes = points.detach().transpose(1, 2).to(torch.float64).contiguous()  # [B, 3, P]
+        origin, unit = self.origins[volume_index][:, :, None], self.units[volume_index][:, None, None]
+        shapes, starts = self.shapes[volume_index], self.starts[volume_index]
+        small = self.solid.numel() < 2**31
+        dtype = torch.int32 if small else torch.int64
+        ijk = clamped_voxel_index(planes, origin, unit, int(self.shapes.max()) if len(self) else 0, dtype)
+        shapes = shapes.to(dtype)
+        ijk = torch.minimum(ijk.add_(1).clamp_(min=0), shapes[:, :, None] + 1)  # padded, clamped onto the border
+        stride = padded_strides(shapes)  # [B, 3]
+        flat = (ijk[:, 0] * stride[:, 0:1]).add_(ijk[:, 1] * stride[:, 1:2]).add_(ijk[:, 2])
+        return flat.add_(starts.to(dtype)[:, None])
+
     def solid_voxels(self, volume_index: torch.Tensor, ijk: torch.Tensor) -> torch.Tensor:
         """Solid flags ``[B, ...]`` of voxels ``ijk [B, ..., 3]`` (any range; outside = solid)."""
         lead = (-1,) + (1,) * (ijk.dim() - 2)
@@ -313,17 +339,22 @@ class SceneVolumes:
         volume read for one step (a dynamic scene at one time) never packs its columns.
         """
         shapes = self.shapes[volume_index]  # [b, 3]
-        # padded_ij of both axes in one pass: clamped onto the solid border
-        padded = torch.minimum((ixy + 1).clamp_(min=0), shapes[:, None, None, :2] + 1)  # [b, L, L, 2]
-        i, j = padded[..., 0], padded[..., 1]
-        heights = padded_height(iz, shapes[:, 2:3])  # [b, L] padded, on the border outside
-        self._lookups += i.numel() * iz.shape[1]
+        heights = padded_height(iz.long(), shapes[:, 2:3])  # [b, L] padded, on the border outside
+        self._lookups += ixy.shape[0] * ixy.shape[1] * ixy.shape[2] * iz.shape[1]
         if self._words is None and self._lookups < BUILD_AFTER * self.solid.numel():
+            i, j = padded_ij(ixy[..., 0].long(), ixy[..., 1].long(), shapes[:, None, None, :])
             return torch.cat([self._lattice_points(volume_index[a:a + POINT_CHUNK], i[a:a + POINT_CHUNK],
                                                    j[a:a + POINT_CHUNK], heights[a:a + POINT_CHUNK], m, cells)
                               for a in range(0, i.shape[0], POINT_CHUNK)])
         words = self.column_words
-        rows = (i * (shapes[:, None, None, 1] + 2)).add_(j).add_(self.column_starts[volume_index][:, None, None])
+        # int32 indices (canonical occupancy's clamped_voxel_index) stay int32 while the rows fit
+        small = ixy.dtype == torch.int32 and words.shape[0] < 2**31
+        ixy, shapes = (ixy, shapes.int()) if small else (ixy.long(), shapes)
+        # padded_ij of both axes in one pass: clamped onto the solid border
+        padded = torch.minimum((ixy + 1).clamp_(min=0), shapes[:, None, None, :2] + 1)  # [b, L, L, 2]
+        i, j = padded[..., 0], padded[..., 1]
+        rows = (i * (shapes[:, None, None, 1] + 2)).add_(j).add_(
+            self.column_starts[volume_index].to(i.dtype)[:, None, None])
         union, width = words[rows], words.shape[1]  # [b, L, L, W]
         for axis in (1, 2):  # each cell's (m + 1) columns along x, then y (blocks share their ends)
             block = union.narrow(axis, 0, cells * m).unflatten(axis, (cells, m))  # [.., cells, m, ..]
