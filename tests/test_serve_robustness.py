@@ -137,6 +137,19 @@ def test_a_step_that_keeps_failing_sends_realtime_sessions_an_error():
     assert "engine step failed" in errors[0]["message"] and "engine broke" in errors[0]["message"]
 
 
+def test_the_server_freezes_what_it_made_before_serving_out_of_the_collector():
+    """The startup's objects (torch, FastAPI, the model) are frozen when the server starts: a full
+    collection over them took 223 ms, two ticks, whenever it fell due while serving."""
+    from hoi_controller.serve.app import create_app
+    from tests.serve_support import running_server
+
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    with running_server(create_app(make_manager(FakeEngine()))):
+        assert gc.get_freeze_count() > 10_000
+    gc.unfreeze()
+
+
 def test_healthz_is_not_ok_once_the_tick_loop_has_ended():
     from hoi_controller.serve.app import create_app
     from tests.serve_support import running_server

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import hmac
 import ipaddress
 import socket
@@ -117,6 +118,10 @@ def create_app(manager: SessionManager | None, token: str | None = None, playbac
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
+        # the objects made so far (torch, FastAPI, pydantic, the model: about 330k) live as long as
+        # the server; frozen, the collector's full passes skip them (one took 223 ms, two ticks)
+        gc.collect()
+        gc.freeze()
         task = asyncio.create_task(manager.ticker.run()) if manager is not None else None
         app.state.tick_task = task
         try:
