@@ -137,6 +137,72 @@ def test_a_step_that_keeps_failing_sends_realtime_sessions_an_error():
     assert "engine step failed" in errors[0]["message"] and "engine broke" in errors[0]["message"]
 
 
+def _ticking(ticker: Ticker, seconds: float, on_step=None):
+    """Run ``ticker`` for ``seconds`` on a fresh loop with one realtime agent."""
+    async def main():
+        ticker.engine.ids = [0]
+        ticker.realtime_agents = 1
+        if on_step is not None:
+            ticker.on_step = on_step
+        task = asyncio.create_task(ticker.run())
+        await asyncio.sleep(seconds)
+        ticker.stop()
+        await task
+        ticker.close()
+
+    asyncio.run(main())
+
+
+def test_a_fan_out_that_keeps_failing_is_reported_as_failures_in_a_row():
+    ticker = make_manager(FakeEngine()).ticker
+    reports = []
+    ticker.on_error = reports.append
+
+    def broken(arrays, tick):
+        raise ValueError("fan-out broke")
+
+    _ticking(ticker, 0.3, broken)
+    assert ticker.metrics.tick_errors >= 3 and reports and "fan-out broke" in reports[0]
+
+
+def test_an_event_loop_that_falls_behind_holds_the_clock_back_instead_of_piling_steps_up():
+    ticker = make_manager(FakeEngine(), hz=50.0).ticker
+    backlog = []
+
+    def slow(arrays, tick):  # the loop is blocked for 3 ticks at every hand-off
+        backlog.append(ticker.metrics.steps - len(backlog))
+        time.sleep(0.06)
+
+    _ticking(ticker, 0.5, slow)
+    assert len(backlog) >= 3 and max(backlog) <= 1  # never more than the step in hand waited
+    assert ticker.metrics.missed_ticks > 0
+
+
+def test_an_engine_thread_that_dies_ends_the_clock_and_fails_later_calls():
+    engine = FakeEngine()
+
+    def fatal():
+        raise SystemExit("engine gone")
+
+    engine.step = fatal
+    ticker = make_manager(engine).ticker
+
+    async def main():
+        ticker.engine.ids = [0]
+        ticker.realtime_agents = 1
+        await asyncio.wait_for(ticker.run(), 5)  # ends by itself
+        with pytest.raises(RuntimeError, match="ended"):
+            await ticker.call(lambda: None)
+        other = Ticker(ticker.backend, None)
+        try:
+            with pytest.raises(RuntimeError, match="StopIteration"):  # a future refuses StopIteration itself
+                await asyncio.wait_for(other.call(next, iter(())), 5)
+        finally:
+            other.close()
+
+    asyncio.run(main())
+
+
 def test_the_server_freezes_what_it_made_before_serving_out_of_the_collector():
     """The startup's objects (torch, FastAPI, the model) are frozen when the server starts: a full
     collection over them took 223 ms, two ticks, whenever it fell due while serving."""
@@ -145,9 +211,11 @@ def test_the_server_freezes_what_it_made_before_serving_out_of_the_collector():
 
     gc.unfreeze()
     assert gc.get_freeze_count() == 0
-    with running_server(create_app(make_manager(FakeEngine()))):
-        assert gc.get_freeze_count() > 10_000
-    gc.unfreeze()
+    try:
+        with running_server(create_app(make_manager(FakeEngine()))):
+            assert gc.get_freeze_count() > 10_000
+    finally:
+        gc.unfreeze()
 
 
 def test_healthz_is_not_ok_once_the_tick_loop_has_ended():

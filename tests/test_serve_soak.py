@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import json
 import os
-import select
+import queue
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -47,10 +48,25 @@ def checkpoint(demo_store, tmp_path_factory):
     return save_policy(tmp_path_factory.mktemp("soak-policy") / "tiny.pt", load_stats([str(demo_store)]))
 
 
-def _line(process, timeout: float) -> str:
-    """The clients' next line of output (bounded wait; the process's end is an empty line)."""
-    ready, _, _ = select.select([process.stdout], [], [], timeout)
-    return process.stdout.readline().strip() if ready else ""
+def _lines(process) -> queue.Queue:
+    """The clients' output lines, read on a thread of their own (a bounded wait for each is a
+    ``get`` with a timeout, whatever the pipe's buffering)."""
+    lines: queue.Queue = queue.Queue()
+
+    def read():
+        for line in process.stdout:
+            lines.put(line.strip())
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines
+
+
+def _line(lines: queue.Queue, timeout: float) -> str:
+    """The next line, or "" after ``timeout`` s."""
+    try:
+        return lines.get(timeout=timeout)
+    except queue.Empty:
+        return ""
 
 
 @pytest.mark.alone  # real time: a test on the other xdist worker would take the core the ticks need
@@ -67,13 +83,15 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
         with running_server(app) as (address, _):
             process = subprocess.Popen([sys.executable, "-m", "tests.soak_clients", address, str(SESSIONS), str(AGENTS),
                                         str(SECONDS), str(STALLED_AGENTS)], cwd=root, stdout=subprocess.PIPE, text=True)
+            lines = _lines(process)
             try:
-                assert _line(process, 300) == "ready", "the sessions could not all start"
+                started = _line(lines, 300)
+                assert started == "ready", f"the sessions could not all start: {started or 'no reply'}"
                 first = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps, len(metrics.latencies))
-                assert _line(process, SECONDS + 60) == "end"
+                assert _line(lines, SECONDS + 60) == "end"
                 last = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps)
                 latencies = list(metrics.latencies)[first[3]:]
-                record = json.loads(_line(process, 120) or "{}")
+                record = json.loads(_line(lines, 120) or "{}")
             finally:
                 process.kill()
                 process.wait()

@@ -142,7 +142,10 @@ class Ticker:
         self._thread: threading.Thread | None = None
         self._start = threading.Lock()
         self._closed = False
+        self._ended = False  # the engine thread has ended (close(), or an error that escaped it)
         self._clock: asyncio.AbstractEventLoop | None = None  # the loop run() ticks for, while it runs
+        self._delivered = threading.Event()  # the last step's hand-off has run on the loop
+        self._delivered.set()
 
     @property
     def engine(self):
@@ -153,18 +156,24 @@ class Ticker:
 
     def _thread_started(self) -> None:
         with self._start:
-            if self._closed:
-                raise RuntimeError("the server's engine thread has been closed")
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._work, name="hoi-engine", daemon=True)
-                self._thread.start()
+            self._thread_started_locked()
+
+    def _thread_started_locked(self) -> None:
+        if self._closed:
+            raise RuntimeError("the server's engine thread has been closed")
+        if self._ended:
+            raise RuntimeError("the server's engine thread has ended")
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="hoi-engine", daemon=True)
+            self._thread.start()
 
     async def call(self, fn: Callable, *args):
         """Run ``fn(*args)`` on the engine thread, between ticks; its result (or exception)."""
-        self._thread_started()
         loop = asyncio.get_running_loop()
         future = loop.create_future()
-        self._jobs.put((fn, args, loop, future))
+        with self._start:  # not after close()'s stop: a job behind it would never be settled
+            self._thread_started_locked()
+            self._jobs.put((fn, args, loop, future))
         return await future
 
     async def run(self) -> None:
@@ -181,6 +190,18 @@ class Ticker:
     # --- the engine thread --------------------------------------------------------------------
 
     def _work(self) -> None:
+        try:
+            self._clock_loop()
+        finally:  # however it ends: no caller waits forever, and run() (so /healthz) ends too
+            with self._start:  # call() puts no job after this
+                self._ended = True
+                self._cancel_pending()
+            clock = self._clock
+            if clock is not None and not self._closed:
+                log.error("the engine thread ended")
+                _post(clock, self.stop)
+
+    def _clock_loop(self) -> None:
         due = None  # when the next tick is due (time.monotonic), while run() runs
         while True:
             loop = self._clock
@@ -202,7 +223,6 @@ class Ticker:
                 continue
             if loop is not None and due is not None:
                 due = self._tick(loop, due)
-        self._cancel_pending()
 
     def _run_job(self, fn, args, loop, future) -> None:
         try:
@@ -214,6 +234,11 @@ class Ticker:
     def _tick(self, loop, due: float) -> float:
         """The tick due at ``due`` (now); returns when the next one is due."""
         deadline, arrays, latency = due + self.period, None, 0.0
+        # at most one step waits for the event loop: a loop that falls behind delays the clock
+        # (its ticks count as missed) instead of piling steps up in memory
+        while not self._delivered.wait(self.period):
+            if self._clock is None or self._closed:
+                break
         if self.realtime_agents > 0:
             try:
                 start = time.perf_counter()
@@ -221,7 +246,6 @@ class Ticker:
                 latency = time.perf_counter() - start
                 self.metrics.latencies.append(latency)
                 self.metrics.steps += 1
-                self.failing = 0
             except Exception as exc:  # one bad step must not end the clock of every session
                 _post(loop, self._failed, exc)
         tick = self.metrics.ticks
@@ -235,7 +259,9 @@ class Ticker:
             self.metrics.ticks += skipped - 1
             following += skipped * self.period
         if arrays is not None:
-            _post(loop, self._deliver, arrays, tick, deadline if now <= deadline else None)
+            self._delivered.clear()
+            if not _post(loop, self._deliver, arrays, tick, deadline if now <= deadline else None):
+                self._delivered.set()
         return following
 
     def _cancel_pending(self) -> None:
@@ -253,8 +279,11 @@ class Ticker:
         """Fan a step out; ``deadline``: when the next tick is due (None: the step itself was late)."""
         try:
             self.on_step(arrays, tick)
+            self.failing = 0  # a tick that stepped and fanned out: the failures in a row end
         except Exception as exc:
             self._failed(exc)
+        finally:
+            self._delivered.set()
         if deadline is not None and time.monotonic() > deadline:  # handed out after the next tick was due
             self.metrics.late_ticks += 1
 
@@ -274,27 +303,31 @@ class Ticker:
         self._stopped.set()
 
     def close(self) -> None:
-        """End the engine thread once the jobs queued before it are done (later calls fail)."""
+        """End the engine thread: the job it runs finishes, queued ones are cancelled, later calls fail."""
         with self._start:
             self._closed = True
             thread = self._thread
-        if thread is not None:
+            self._cancel_pending()
             self._jobs.put(_STOP)
+        if thread is not None:
             thread.join()
 
 
 def _settle(future: asyncio.Future, result, error) -> None:
     if future.cancelled():
         return
+    if isinstance(error, StopIteration):  # a future refuses it (it would end a coroutine)
+        error = RuntimeError(f"the job raised StopIteration: {error}")
     if error is not None:
         future.set_exception(error)
     else:
         future.set_result(result)
 
 
-def _post(loop: asyncio.AbstractEventLoop, fn: Callable, *args) -> None:
-    """``fn(*args)`` on ``loop`` from the engine thread (dropped once the loop is closed)."""
+def _post(loop: asyncio.AbstractEventLoop, fn: Callable, *args) -> bool:
+    """``fn(*args)`` on ``loop`` from the engine thread; False once the loop is closed (dropped)."""
     try:
         loop.call_soon_threadsafe(fn, *args)
+        return True
     except RuntimeError:
-        pass
+        return False

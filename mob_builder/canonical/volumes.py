@@ -345,7 +345,7 @@ class SceneVolumes:
             i, j = padded_ij(ixy[..., 0].long(), ixy[..., 1].long(), shapes[:, None, None, :])
             return torch.cat([self._lattice_points(volume_index[a:a + POINT_CHUNK], i[a:a + POINT_CHUNK],
                                                    j[a:a + POINT_CHUNK], heights[a:a + POINT_CHUNK], m, cells)
-                              for a in range(0, i.shape[0], POINT_CHUNK)])
+                              for a in range(0, max(i.shape[0], 1), POINT_CHUNK)])  # an empty batch: one empty part
         words = self.column_words
         # int32 indices (canonical occupancy's clamped_voxel_index) stay int32 while the rows fit
         small = ixy.dtype == torch.int32 and words.shape[0] < 2**31
