@@ -97,7 +97,7 @@ def metrics_snapshot(manager: SessionManager | None) -> dict:
     m = manager.ticker.metrics
     return {"sessions": len(manager.sessions), "agents": manager.agent_count,
             "realtime_agents": manager.ticker.realtime_agents, "ticks": m.ticks, "missed_ticks": m.missed_ticks,
-            "missed_ticks_engine": m.missed_ticks_engine,
+            "missed_ticks_engine": m.missed_ticks_engine, "late_ticks": m.late_ticks,
             "steps": m.steps, "dropped_clients": m.dropped_clients, "sessions_opened": m.sessions_opened,
             "errors_sent": m.errors_sent, "tick_errors": m.tick_errors, "step_latency": m.latency_percentiles()}
 
