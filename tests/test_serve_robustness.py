@@ -178,6 +178,7 @@ def test_an_event_loop_that_falls_behind_holds_the_clock_back_instead_of_piling_
     assert ticker.metrics.missed_ticks > 0
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the SystemExit it is about
 def test_an_engine_thread_that_dies_ends_the_clock_and_fails_later_calls():
     engine = FakeEngine()
 
