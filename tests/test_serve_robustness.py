@@ -178,8 +178,11 @@ def test_an_event_loop_that_falls_behind_holds_the_clock_back_instead_of_piling_
     assert ticker.metrics.missed_ticks > 0
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the SystemExit it is about
-def test_an_engine_thread_that_dies_ends_the_clock_and_fails_later_calls():
+def test_an_engine_thread_that_dies_ends_the_clock_and_fails_later_calls(monkeypatch):
+    import threading
+
+    ended = []  # the thread's SystemExit, which is what the test is about (not an unexpected error)
+    monkeypatch.setattr(threading, "excepthook", lambda args: ended.append(args.exc_type))
     engine = FakeEngine()
 
     def fatal():
@@ -202,6 +205,8 @@ def test_an_engine_thread_that_dies_ends_the_clock_and_fails_later_calls():
             other.close()
 
     asyncio.run(main())
+    ticker._thread.join(5)
+    assert ended == [SystemExit]
 
 
 def test_the_server_freezes_what_it_made_before_serving_out_of_the_collector():
