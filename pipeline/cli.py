@@ -413,7 +413,7 @@ class LengthUnits(str, Enum):
     mm = "mm"
 
 
-def _scene_source(source: str, unit: float, up: UpAxis, units: LengthUnits, floor: str | None, max_voxels: int):
+def _scene_source(source: str, unit: float | None, up: UpAxis, units: LengthUnits, floor: str | None, max_voxels: int):
     from mob_builder.scene import load_scene_source
 
     return load_scene_source(source, unit=unit, up=up.value, units=units.value, floor=floor, max_voxels=max_voxels)
@@ -423,7 +423,8 @@ def _scene_source(source: str, unit: float, up: UpAxis, units: LengthUnits, floo
 def scene_voxelize(
     source: Annotated[str, typer.Argument(help=SCENE_SOURCE_HELP)],
     out: Annotated[Path, typer.Option(help="Scene file to write (.npz; loads without the source files).")],
-    unit: Annotated[float, typer.Option(help="Voxel edge in metres (a YAML scene's own unit is overridden).")] = 0.04,
+    unit: Annotated[float | None, typer.Option(help="Voxel edge in metres (default: a YAML scene's or preset's own "
+                                                    "unit, else 0.04; given, it overrides theirs).")] = None,
     up: Annotated[UpAxis, typer.Option(help="Up axis of the source file.")] = UpAxis.z,
     units: Annotated[LengthUnits, typer.Option(help="Length unit of the source file.")] = LengthUnits.m,
     floor: Annotated[str | None, typer.Option(help="'auto' (detect the floor surface), 'none', or a height z in "
@@ -454,7 +455,8 @@ def scene_render(
     source: Annotated[str, typer.Argument(help=SCENE_SOURCE_HELP)],
     out: Annotated[Path, typer.Option(help="PNG to write.")] = Path("scene.png"),
     t: Annotated[float, typer.Option("--t", help="Time in seconds (where the moving parts are).")] = 0.0,
-    unit: Annotated[float, typer.Option(help="Voxel edge in metres when the source is not a saved scene.")] = 0.04,
+    unit: Annotated[float | None, typer.Option(help="Voxel edge in metres when the source is not a saved scene "
+                                                    "(default as for voxelize).")] = None,
     up: Annotated[UpAxis, typer.Option(help="Up axis of the source file.")] = UpAxis.z,
     units: Annotated[LengthUnits, typer.Option(help="Length unit of the source file.")] = LengthUnits.m,
     floor: Annotated[str | None, typer.Option(help="'auto', 'none' or a height in metres (see voxelize).")] = None,

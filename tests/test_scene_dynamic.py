@@ -119,6 +119,12 @@ def test_saved_dynamic_scene_loads_without_the_sources(tmp_path, doors):
     (lambda s: s.update(bounds=[[0, 0, 0], [4000, 4000, 3]]), "voxels \\(limit"),
     (lambda s: s["moving"][0]["motion"]["rotate"].update(deg_per_s=1.0e-320), r"deg_per_s: must be 0 \(still\)"),
     (lambda s: s["moving"][0]["motion"]["rotate"].update(deg_per_s=1e5), r"deg_per_s: must be 0 \(still\)"),
+    (lambda s: s["moving"][0]["motion"]["rotate"].update(deg_per_s=True), r"deg_per_s: expected a number, got True"),
+    (lambda s: s["moving"][0]["motion"]["rotate"].update(deg_per_s=float("nan")), r"deg_per_s: expected a finite number"),
+    (lambda s: s["moving"][0]["motion"]["rotate"].update(center=[0, 1]), r"rotate\.center: expected 3 finite numbers, got \[0, 1\]"),
+    (lambda s: s.update(unit="fine"), r"bad\.yaml: unit: expected a number, got 'fine'"),
+    (lambda s: s.update(floor="ground"), r"floor 'ground' is not 'auto', 'none' or a finite height"),
+    (lambda s: s.update(floor=float("inf")), r"floor inf is not 'auto', 'none' or a finite height"),
 ])
 def test_bad_yaml_scenes_name_the_file_and_the_problem(tmp_path, change, message):
     spec = doors_spec()
@@ -128,6 +134,14 @@ def test_bad_yaml_scenes_name_the_file_and_the_problem(tmp_path, change, message
     with pytest.raises(SceneError, match=message) as info:
         load_scene_source(path)
     assert "bad.yaml" in str(info.value)
+
+
+def test_a_yaml_scene_keeps_its_own_unit_unless_one_is_given(tmp_path):
+    path = tmp_path / "coarse.yaml"
+    path.write_text(yaml.safe_dump(doors_spec(unit=0.08)))
+    assert load_scene_source(path).unit == 0.08
+    assert load_scene_source(path, unit=0.05).unit == 0.05
+    assert load_scene_source("revolving-door").unit == 0.04
 
 
 def test_presets_are_the_papers_revolving_door_and_a_sliding_obstacle():

@@ -31,6 +31,7 @@ from mob_builder.canonical.volumes import SceneVolumes, grid_coordinates
 from mob_builder.grid import VoxelGrid
 from mob_builder.rotations import quat_slerp, quat_to_matrix
 from mob_builder.scene.base import SCENE_FORMAT, Scene, SceneError
+from mob_builder.scene.spec import finite_number, finite_vector, spec_keys
 
 #: Largest spacing (voxels of the scene unit) of a moving part's surface samples.
 SAMPLE_SPACING = 0.4
@@ -52,38 +53,6 @@ RECENT_BYTES = 256 * 2 ** 20
 # --- motions ------------------------------------------------------------------------------------
 
 
-def _vector(value, n: int, where: str) -> np.ndarray:
-    try:
-        out = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise SceneError(f"{where}: expected {n} numbers, got {value!r}") from None
-    if out.shape != (n,) or not np.isfinite(out).all():
-        raise SceneError(f"{where}: expected {n} finite numbers, got {value!r}")
-    return out
-
-
-def _number(value, where: str) -> float:
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise SceneError(f"{where}: expected a number, got {value!r}") from None
-    if not math.isfinite(out):
-        raise SceneError(f"{where}: expected a finite number, got {value!r}")
-    return out
-
-
-def _keys(spec, allowed: set[str], where: str, required: tuple[str, ...] = ()) -> dict:
-    if not isinstance(spec, dict):
-        raise SceneError(f"{where}: expected a mapping, got {type(spec).__name__}")
-    unknown = sorted(set(spec) - allowed)
-    if unknown:
-        raise SceneError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    missing = [k for k in required if k not in spec]
-    if missing:
-        raise SceneError(f"{where}: missing key(s) {missing}")
-    return spec
-
-
 class Motion:
     """A rigid motion: :meth:`pose` gives ``(R [3, 3], p [3])`` with ``x(t) = R x_rest + p`` (m, s)."""
 
@@ -101,7 +70,7 @@ class Motion:
 
     @staticmethod
     def from_dict(spec, where: str) -> Motion:
-        spec = _keys(spec, {"rotate", "slide", "keyframes"}, where)
+        spec = spec_keys(spec, {"rotate", "slide", "keyframes"}, where)
         if len(spec) != 1:
             raise SceneError(f"{where}: give exactly one of rotate, slide or keyframes")
         (kind, body), = spec.items()
@@ -120,17 +89,17 @@ class Rotate(Motion):
 
     @classmethod
     def parse(cls, spec, where: str) -> Rotate:
-        spec = _keys(spec, {"axis", "center", "deg_per_s", "phase_deg"}, where, ("deg_per_s",))
-        axis = _vector(spec.get("axis", [0, 0, 1]), 3, f"{where}.axis")
+        spec = spec_keys(spec, {"axis", "center", "deg_per_s", "phase_deg"}, where, ("deg_per_s",))
+        axis = finite_vector(spec.get("axis", [0, 0, 1]), 3, f"{where}.axis")
         if np.linalg.norm(axis) == 0:
             raise SceneError(f"{where}.axis: must not be zero")
-        speed = _number(spec["deg_per_s"], f"{where}.deg_per_s")
+        speed = finite_number(spec["deg_per_s"], f"{where}.deg_per_s")
         # a tiny non-zero speed makes the period 360 / speed overflow to inf (and the swept grid NaN)
         if speed != 0 and not MIN_DEG_PER_S <= abs(speed) <= MAX_DEG_PER_S:
             raise SceneError(f"{where}.deg_per_s: must be 0 (still) or between {MIN_DEG_PER_S:g} and "
                              f"{MAX_DEG_PER_S:g} in magnitude, got {speed!r}")
-        return cls(axis / np.linalg.norm(axis), _vector(spec.get("center", [0, 0, 0]), 3, f"{where}.center"),
-                   speed, _number(spec.get("phase_deg", 0), where))
+        return cls(axis / np.linalg.norm(axis), finite_vector(spec.get("center", [0, 0, 0]), 3, f"{where}.center"),
+                   speed, finite_number(spec.get("phase_deg", 0), where))
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         # Rodrigues, R = cos I + sin [a]x + (1 - cos) a a^T: called for every part at every step
@@ -164,7 +133,7 @@ class Slide(Motion):
 
     @classmethod
     def parse(cls, spec, where: str) -> Slide:
-        spec = _keys(spec, {"path", "speed", "mode"}, where, ("path", "speed"))
+        spec = spec_keys(spec, {"path", "speed", "mode"}, where, ("path", "speed"))
         try:
             path = np.asarray(spec["path"], dtype=np.float64)
         except (TypeError, ValueError):
@@ -174,7 +143,7 @@ class Slide(Motion):
         mode = spec.get("mode", "pingpong")
         if mode not in ("pingpong", "loop"):
             raise SceneError(f"{where}.mode: {mode!r} is not 'pingpong' or 'loop'")
-        speed = _number(spec["speed"], f"{where}.speed")
+        speed = finite_number(spec["speed"], f"{where}.speed")
         if speed <= 0:
             raise SceneError(f"{where}.speed: must be positive")
         return cls(path, speed, mode)
@@ -215,18 +184,18 @@ class Keyframes(Motion):
         times, moves, quats = [], [], []
         for n, key in enumerate(spec):
             at = f"{where}[{n}]"
-            key = _keys(key, {"t", "translate", "rotate_z_deg", "quat"}, at, ("t",))
-            times.append(_number(key["t"], f"{at}.t"))
-            moves.append(_vector(key.get("translate", [0, 0, 0]), 3, f"{at}.translate"))
+            key = spec_keys(key, {"t", "translate", "rotate_z_deg", "quat"}, at, ("t",))
+            times.append(finite_number(key["t"], f"{at}.t"))
+            moves.append(finite_vector(key.get("translate", [0, 0, 0]), 3, f"{at}.translate"))
             if "quat" in key and "rotate_z_deg" in key:
                 raise SceneError(f"{at}: give quat or rotate_z_deg, not both")
             if "quat" in key:
-                q = _vector(key["quat"], 4, f"{at}.quat")
+                q = finite_vector(key["quat"], 4, f"{at}.quat")
                 if np.linalg.norm(q) == 0:
                     raise SceneError(f"{at}.quat: must not be zero")
                 quats.append(q / np.linalg.norm(q))
             else:
-                angle = math.radians(_number(key.get("rotate_z_deg", 0), f"{at}.rotate_z_deg"))
+                angle = math.radians(finite_number(key.get("rotate_z_deg", 0), f"{at}.rotate_z_deg"))
                 quats.append(np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)]))
         times = np.asarray(times)
         if (np.diff(times) <= 0).any():

@@ -5,13 +5,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from mob_builder.conventions import DEFAULT_UNIT
 from mob_builder.scene.base import MAX_SCENE_VOXELS, Scene, SceneError, load_scene
 
 #: Suffixes read as YAML scene descriptions.
 YAML_SUFFIXES = (".yaml", ".yml")
 
 
-def load_scene_source(source: str | os.PathLike, unit: float = 0.04, up: str = "z", units: str = "m",
+def load_scene_source(source: str | os.PathLike, unit: float | None = None, up: str = "z", units: str = "m",
                       floor=None, max_voxels: int = MAX_SCENE_VOXELS, margin: float | None = None) -> Scene:
     """A :class:`~mob_builder.scene.base.Scene` from any of:
 
@@ -22,6 +23,8 @@ def load_scene_source(source: str | os.PathLike, unit: float = 0.04, up: str = "
     * a YAML scene (:mod:`~mob_builder.scene.yaml_scene`; ``unit`` overrides the file's);
     * a preset name (``revolving-door``, ``sliding-obstacle``).
 
+    ``unit`` (m): the voxel edge; None: a YAML scene's or preset's own, else ``DEFAULT_UNIT`` (4 cm).
+
     ``floor``: None (none; a YAML scene's or a scan's own default), ``"auto"`` or a height (m).
     Raises :class:`SceneError` naming the source and the problem.
     """
@@ -31,9 +34,10 @@ def load_scene_source(source: str | os.PathLike, unit: float = 0.04, up: str = "
     from mob_builder.scene.yaml_scene import PRESETS, load_scene_yaml, preset_scene
 
     margin = DEFAULT_MARGIN if margin is None else margin
+    own_unit, unit = unit, DEFAULT_UNIT if unit is None else unit  # YAML scenes and presets have their own
     text = str(source)
     if text in PRESETS and not Path(text).exists():
-        return preset_scene(text, unit=unit, max_voxels=max_voxels)
+        return preset_scene(text, unit=own_unit, max_voxels=max_voxels)
     path = Path(source)
     if not path.is_file():
         raise SceneError(f"{path}: no such scene file, and not a preset ({', '.join(sorted(PRESETS))})")
@@ -51,7 +55,7 @@ def load_scene_source(source: str | os.PathLike, unit: float = 0.04, up: str = "
                                 max_voxels=max_voxels, name=path.stem)
         return load_scene(path, max_voxels=max_voxels)
     if suffix in YAML_SUFFIXES:
-        return load_scene_yaml(path, unit=unit, floor=floor, max_voxels=max_voxels)
+        return load_scene_yaml(path, unit=own_unit, floor=floor, max_voxels=max_voxels)
     if suffix in MESH_SUFFIXES:
         try:
             mesh = load_mesh(path, units=units, up=up)

@@ -18,6 +18,7 @@ from mob_builder.grid import VoxelGrid
 from mob_builder.scene.base import MAX_SCENE_VOXELS, SceneError, StaticScene
 from mob_builder.scene.mesh import SceneMesh, clean_mesh
 from mob_builder.scene.raster import surface_voxels
+from mob_builder.scene.spec import finite_number
 from mob_builder.scene.winding import inside_voxels
 
 #: Free space kept around a mesh on every horizontal side (m), so agents can walk around it.
@@ -106,12 +107,9 @@ def floor_height(floor, mesh: SceneMesh, unit: float, where: str) -> float | Non
     if floor == "auto":
         return detect_floor(mesh, unit)
     try:
-        value = float(floor)
-    except (TypeError, ValueError):
-        raise SceneError(f"{where}: floor {floor!r} is not 'auto', 'none' or a height in metres") from None
-    if not math.isfinite(value):
-        raise SceneError(f"{where}: floor height {value} is not finite")
-    return value
+        return finite_number(floor, f"{where}: floor")
+    except SceneError:
+        raise SceneError(f"{where}: floor {floor!r} is not 'auto', 'none' or a finite height in metres") from None
 
 
 def fill_floor(volume: np.ndarray, grid: VoxelGrid, height: float) -> None:

@@ -3,7 +3,7 @@
 ::
 
     name: lobby                 # optional
-    unit: 0.04                  # m (the command line's --unit overrides it)
+    unit: 0.04                  # m (default 0.04; a --unit on the command line overrides it)
     floor: 0.0                  # auto | none | a height in m (default none)
     bounds: [[-5, -5, -0.1], [5, 5, 2.6]]   # optional, m; else the geometry's reach + margin
     margin: 1.0                 # m of free space around the geometry when bounds is not given
@@ -37,9 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mob_builder.conventions import DEFAULT_UNIT
 from mob_builder.scene.base import MAX_SCENE_VOXELS, SceneError, StaticScene
-from mob_builder.scene.dynamic import DynamicScene, Motion, MovingPart, _keys, _number, _vector
+from mob_builder.scene.dynamic import DynamicScene, Motion, MovingPart
 from mob_builder.scene.mesh import SceneMesh, SceneMeshError, concatenate, load_mesh
+from mob_builder.scene.spec import finite_number, finite_vector, spec_keys
 from mob_builder.scene.voxels import DEFAULT_MARGIN, fill_floor, floor_height, mesh_grid, voxelize_mesh
 
 _TOP_KEYS = {"name", "unit", "floor", "bounds", "margin", "static", "moving"}
@@ -74,8 +76,8 @@ def _geometry(spec: dict, where: str, folder: Path) -> SceneMesh:
     if ("mesh" in spec) == ("box" in spec):
         raise SceneError(f"{where}: a part needs exactly one of 'mesh' or 'box' (its geometry)")
     if "box" in spec:
-        body = _keys(spec["box"], {"min", "max"}, f"{where}.box", ("min", "max"))
-        lower, upper = _vector(body["min"], 3, f"{where}.box.min"), _vector(body["max"], 3, f"{where}.box.max")
+        body = spec_keys(spec["box"], {"min", "max"}, f"{where}.box", ("min", "max"))
+        lower, upper = finite_vector(body["min"], 3, f"{where}.box.min"), finite_vector(body["max"], 3, f"{where}.box.max")
         if (upper <= lower).any():
             raise SceneError(f"{where}.box: max {upper.tolist()} must exceed min {lower.tolist()} on every axis")
         mesh = box_mesh(lower, upper)
@@ -86,9 +88,9 @@ def _geometry(spec: dict, where: str, folder: Path) -> SceneMesh:
             mesh = load_mesh(path, units=str(spec.get("units", "m")), up=str(spec.get("up", "z")))
         except SceneMeshError as exc:
             raise SceneError(f"{where}: {exc}") from None
-    angle = math.radians(_number(spec.get("rotate_z_deg", 0.0), f"{where}.rotate_z_deg"))
+    angle = math.radians(finite_number(spec.get("rotate_z_deg", 0.0), f"{where}.rotate_z_deg"))
     rotation = np.array([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]])
-    return mesh.transformed(rotation, _vector(spec.get("translate", [0, 0, 0]), 3, f"{where}.translate"))
+    return mesh.transformed(rotation, finite_vector(spec.get("translate", [0, 0, 0]), 3, f"{where}.translate"))
 
 
 def scene_from_spec(spec, where: str, folder: Path = Path("."), unit: float | None = None, floor=None,
@@ -97,8 +99,8 @@ def scene_from_spec(spec, where: str, folder: Path = Path("."), unit: float | No
 
     ``unit`` / ``floor`` override the file's. ``where`` (the file) prefixes every message.
     """
-    spec = _keys(spec, _TOP_KEYS, where)
-    unit = _number(unit if unit is not None else spec.get("unit", 0.04), f"{where}: unit")
+    spec = spec_keys(spec, _TOP_KEYS, where)
+    unit = finite_number(unit if unit is not None else spec.get("unit", DEFAULT_UNIT), f"{where}: unit")
     if unit <= 0:
         raise SceneError(f"{where}: unit must be positive, got {unit}")
     static_specs = spec.get("static") or []
@@ -110,7 +112,7 @@ def scene_from_spec(spec, where: str, folder: Path = Path("."), unit: float | No
     statics = []
     for n, part in enumerate(static_specs):
         at = f"{where}: static[{n}]"
-        statics.append(_geometry(_keys(part, _GEOMETRY_KEYS, at), at, folder))
+        statics.append(_geometry(spec_keys(part, _GEOMETRY_KEYS, at), at, folder))
     static = concatenate(statics, "static") if statics else None
     from mob_builder.scene.mesh import clean_mesh
 
@@ -118,7 +120,7 @@ def scene_from_spec(spec, where: str, folder: Path = Path("."), unit: float | No
     parts = []
     for n, part in enumerate(moving_specs):
         at = f"{where}: moving[{n}]"
-        part = _keys(part, _GEOMETRY_KEYS | {"name", "motion"}, at, ("motion",))
+        part = spec_keys(part, _GEOMETRY_KEYS | {"name", "motion"}, at, ("motion",))
         name = str(part.get("name", f"part{n}"))
         geometry = _geometry({k: v for k, v in part.items() if k not in ("name", "motion")}, at, folder)
         parts.append(MovingPart.from_mesh(name, geometry, Motion.from_dict(part["motion"], f"{at}.motion"), unit))
@@ -144,7 +146,7 @@ def scene_from_spec(spec, where: str, folder: Path = Path("."), unit: float | No
         reach = [p.posed_bounds() for p in parts] + ([static.bounds] if static is not None else [])
         reach = np.concatenate(reach)
         grid = mesh_grid(reach.min(0), reach.max(0), unit, where,
-                         margin=_number(spec.get("margin", DEFAULT_MARGIN), f"{where}: margin"), floor=height,
+                         margin=finite_number(spec.get("margin", DEFAULT_MARGIN), f"{where}: margin"), floor=height,
                          max_voxels=max_voxels)
     base = voxelize_mesh(static, grid) if static is not None else np.zeros(grid.shape, dtype=bool)
     if height is not None:
