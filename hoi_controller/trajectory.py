@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +31,7 @@ class StepResult:
     given joints; 0 without a goal); penetration ``[N]`` int64 (solid scene voxels the body
     occupies); goal_world ``[N, 5, 3]``, goal_mask ``[N, 5]`` (the goal in force after the step);
     timing: seconds of ``occupancy``, ``network``, ``field`` and ``other`` work of the step.
+    :meth:`numpy` gives the same step as numpy arrays on the CPU (what a server sends on).
     """
 
     ids: torch.Tensor
@@ -45,9 +47,17 @@ class StepResult:
     goal_mask: torch.Tensor
     timing: dict[str, float] = field(default_factory=dict)
 
+    def numpy(self) -> StepResult:
+        """This step with every array as numpy on the CPU (``timing`` shared)."""
+        return dataclasses.replace(self, **{k: _as_numpy(getattr(self, k)) for k in ("ids", *_STACKED)})
+
 
 _STACKED = ("t", "joints", "poses", "trans", "reached", "done", "goal_distance", "penetration", "goal_world",
             "goal_mask")
+
+
+def _as_numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
 @dataclass

@@ -41,7 +41,8 @@ from hoi_controller.serve.protocol import (
     parse_client,
 )
 from hoi_controller.serve.scenes import SceneCatalog, scene_view
-from hoi_controller.serve.ticker import StepArrays, Ticker
+from hoi_controller.serve.ticker import Ticker
+from hoi_controller.trajectory import StepResult
 from mob_builder.conventions import BODY_JOINT_NAMES, BODY_PARENTS
 from mob_builder.errors import MobError
 
@@ -70,7 +71,7 @@ class ServeLimits:
         return Limits(**asdict(self))
 
 
-def encode_frame(tick: int, t: float, arrays: StepArrays, rows: np.ndarray) -> str:
+def encode_frame(tick: int, t: float, arrays: StepResult, rows: np.ndarray) -> str:
     """The ``frame`` message (JSON text) of the agents at ``rows`` of one step.
 
     Numbers are rounded to 5 decimals (10 µm, 1e-5 rad) and written by orjson straight from the
@@ -240,7 +241,7 @@ class SessionManager:
             if session.mode == "realtime" and session.agents and not session.closing:
                 session.error("", message, "tick")
 
-    def on_step(self, arrays: StepArrays, tick: int) -> None:
+    def on_step(self, arrays: StepResult, tick: int) -> None:
         """Fan one realtime step out: each session gets the rows of its own agents."""
         if not len(arrays.ids):
             return
@@ -427,7 +428,7 @@ class SessionManager:
             raise ProtocolError("type", "out of order: 'step' before 'add_agents'")
         engine = self._engine_of(session)
         for _ in range(message.steps):
-            arrays = await self.ticker.call(lambda: StepArrays.from_result(engine.step()))
+            arrays = await self.ticker.call(lambda: engine.step().numpy())
             session.steps += 1
             text = encode_frame(session.steps, session.steps / self.ticker.hz, arrays, np.arange(len(arrays.ids)))
             if message.id is not None:

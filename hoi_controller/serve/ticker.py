@@ -27,6 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from hoi_controller.trajectory import StepResult
+
 #: The controller's step rate (Hz): one step is 1/10 s of motion.
 TICK_HZ = 10.0
 #: Failed ticks in a row after which realtime sessions are told (``on_error``) the engine is failing.
@@ -53,32 +55,6 @@ class Backend:
             return RolloutEngine(policy, device=device, seed=seed)
 
         return cls(make, standing_start, description=str(getattr(policy, "source", "")))
-
-
-@dataclass
-class StepArrays:
-    """One engine step as numpy, one row per agent (shapes as ``StepResult``'s, float32)."""
-
-    ids: np.ndarray
-    t: np.ndarray
-    joints: np.ndarray
-    poses: np.ndarray
-    trans: np.ndarray
-    reached: np.ndarray
-    done: np.ndarray
-    goal_distance: np.ndarray
-    penetration: np.ndarray
-
-    @classmethod
-    def from_result(cls, result) -> StepArrays:
-        def arr(x, dtype):
-            if hasattr(x, "detach"):
-                x = x.detach().cpu().numpy()
-            return np.asarray(x, dtype=dtype)
-
-        return cls(arr(result.ids, np.int64), arr(result.t, np.float32), arr(result.joints, np.float32),
-                   arr(result.poses, np.float32), arr(result.trans, np.float32), arr(result.reached, bool),
-                   arr(result.done, bool), arr(result.goal_distance, np.float32), arr(result.penetration, np.int64))
 
 
 @dataclass
@@ -129,7 +105,7 @@ class Ticker:
     Ticks run while :meth:`run` runs; :meth:`call` works with or without them.
     """
 
-    def __init__(self, backend: Backend, on_step: Callable[[StepArrays, int], None], hz: float = TICK_HZ) -> None:
+    def __init__(self, backend: Backend, on_step: Callable[[StepResult, int], None], hz: float = TICK_HZ) -> None:
         self.backend, self.on_step, self.period = backend, on_step, 1.0 / hz
         self.hz = hz
         self.metrics = Metrics()
@@ -242,7 +218,7 @@ class Ticker:
         if self.realtime_agents > 0:
             try:
                 start = time.perf_counter()
-                arrays = StepArrays.from_result(self.engine.step())
+                arrays = self.engine.step().numpy()
                 latency = time.perf_counter() - start
                 self.metrics.latencies.append(latency)
                 self.metrics.steps += 1
@@ -275,7 +251,7 @@ class Ticker:
 
     # --- on the event loop ----------------------------------------------------------------------
 
-    def _deliver(self, arrays: StepArrays, tick: int, deadline: float | None) -> None:
+    def _deliver(self, arrays: StepResult, tick: int, deadline: float | None) -> None:
         """Fan a step out; ``deadline``: when the next tick is due (None: the step itself was late)."""
         try:
             self.on_step(arrays, tick)
