@@ -5,7 +5,8 @@ Run: ``python bench/serve.py [--config paper|tiny] [--agents 16,32,64,128] [--se
 
 For each agent count N: the baseline is ``RolloutEngine.step()`` called directly on N standing
 agents with root goals (p50 / p99 ms over the run); then a real ``hoi-serve`` app on a loopback
-port with N / agents-per-session WebSocket sessions receiving their frames for ``--seconds``:
+port with N / agents-per-session WebSocket sessions receiving their frames for ``--seconds``
+(:mod:`hoi_controller.serve.loadgen`'s clients, in a process of their own, as the soak test's):
 the server's step latency p50 / p99 (the same engine call, plus the fan-out and the network),
 missed ticks, and the frame rate the clients saw. N counts as served in real time when no tick
 was missed and every session kept 10 Hz. The controller is freshly initialised (speed does not
@@ -16,8 +17,6 @@ paper config on this CPU, 10,000 on a GPU.
 from __future__ import annotations
 
 import argparse
-import asyncio
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -30,7 +29,8 @@ from hoi_controller.data import load_stats
 from hoi_controller.model import Controller
 from hoi_controller.policy import Policy
 from hoi_controller.rollout import RolloutEngine, standing_start
-from hoi_controller.serve.app import create_app, listening_socket, uvicorn_config
+from hoi_controller.serve.app import create_app, serving_in_thread
+from hoi_controller.serve.loadgen import LoadClients, positions
 from hoi_controller.serve.scenes import SceneCatalog, floor_scene
 from hoi_controller.serve.sessions import ServeLimits, SessionManager
 from hoi_controller.serve.ticker import TICK_HZ, Backend, Ticker
@@ -43,16 +43,10 @@ def fresh_policy(config_name: str, store: Path, device: torch.device) -> Policy:
     return Policy(controller=controller, config=config, source=f"fresh {config_name}", sha256="")
 
 
-def grid_positions(n: int, spacing: float = 0.6) -> np.ndarray:
-    side = int(np.ceil(np.sqrt(n)))
-    k = np.arange(n)
-    return np.stack([(k % side - side / 2) * spacing, (k // side - side / 2) * spacing, np.zeros(n)], axis=1)
-
-
 def engine_alone(policy: Policy, device, n: int, seconds: float) -> tuple[float, float]:
     """p50 / p99 ms of ``step()`` on ``n`` agents, called back to back for about ``seconds``."""
     engine = RolloutEngine(policy, device=device, seed=0)
-    ids = engine.add_agents(standing_start(grid_positions(n), 0.0), floor_scene())
+    ids = engine.add_agents(standing_start(np.array(positions(n)), 0.0), floor_scene())
     mask = torch.zeros(n, 5, dtype=torch.bool)
     mask[:, 0] = True
     engine.set_goal(ids, torch.tensor([[[4.0, 4.0, 0.9]] * 5] * n), mask)
@@ -67,67 +61,28 @@ def engine_alone(policy: Policy, device, n: int, seconds: float) -> tuple[float,
     return float(np.percentile(times, 50) * 1e3), float(np.percentile(times, 99) * 1e3)
 
 
-async def clients(address: str, n: int, per_session: int, seconds: float, metrics) -> tuple[list[int], int]:
-    """Open ceil(n / per_session) sessions placing ``n`` agents; the frames each received in the
-    ``seconds`` after all were placed, and the ticks the server missed meanwhile."""
-    from websockets.asyncio.client import connect
-
-    counts, ready, go = [], [], asyncio.Event()
-
-    async def session(index: int, agents: np.ndarray):
-        async with connect(f"ws://{address}/ws", max_size=None, open_timeout=120) as ws:
-            for message in ({"type": "hello", "version": 1}, {"type": "scene", "preset": "floor"},
-                            {"type": "add_agents", "agents": [{"position": p.tolist()} for p in agents]}):
-                await ws.send(json.dumps(message))
-                while json.loads(await ws.recv())["type"] == "frame":
-                    pass
-            ready.append(index)
-            await go.wait()
-            count, end = 0, time.monotonic() + seconds
-            while time.monotonic() < end:
-                try:
-                    text = await asyncio.wait_for(ws.recv(), max(0.01, end - time.monotonic()))
-                except asyncio.TimeoutError:
-                    break
-                count += text.startswith('{"type":"frame"')
-            counts.append(count)
-
-    positions = grid_positions(n)
-    tasks = [asyncio.create_task(session(i, positions[i:i + per_session])) for i in range(0, n, per_session)]
-    while len(ready) < len(tasks):
-        await asyncio.sleep(0.05)
-    missed = metrics.missed_ticks
-    metrics.latencies.clear()
-    go.set()
-    await asyncio.gather(*tasks)
-    return counts, metrics.missed_ticks - missed
-
-
 def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> dict:
-    import threading
-
-    import uvicorn
-
-    limits = ServeLimits(max_agents=max(n, 1), max_sessions=n // per_session + 2, max_agents_per_session=per_session)
+    """A real server (this process) under ``n`` agents of load clients (a process of their own)."""
+    sessions = -(-n // per_session)
+    limits = ServeLimits(max_agents=sessions * per_session, max_sessions=sessions + 2,
+                         max_agents_per_session=per_session)
     ticker = Ticker(Backend(lambda: RolloutEngine(policy, device=device, seed=0), standing_start), on_step=None)
-    manager = SessionManager(ticker, SceneCatalog(), limits)
-    sock = listening_socket("127.0.0.1", 0, limits.send_buffer_bytes)
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn_config(create_app(manager), limits, ws_ping_interval=None))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    while not server.started:
-        time.sleep(0.02)
-    try:
-        counts, missed = asyncio.run(clients(f"127.0.0.1:{port}", n, per_session, seconds, ticker.metrics))
-        latency = ticker.metrics.latency_percentiles()
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)
-        sock.close()
+    metrics = ticker.metrics
+    app = create_app(SessionManager(ticker, SceneCatalog(), limits))
+    with serving_in_thread(app, limits, ws_ping_interval=None) as (address, _), \
+            LoadClients(address, sessions, per_session, seconds) as load:
+        load.expect("ready", 600)
+        missed, first = metrics.missed_ticks, len(metrics.latencies)
+        load.expect("end", seconds + 120)
+        missed = metrics.missed_ticks - missed
+        latencies = np.asarray(list(metrics.latencies)[first:]) * 1e3
+        record = load.result(120)
+    if record["errors"]:
+        raise RuntimeError(f"{n} agents: {record['errors'][:3]}")
+    counts = [len(ticks) for ticks in record["ticks"].values()]
     rate = min(counts) / seconds if counts else 0.0
-    return {"p50": latency["p50_ms"], "p99": latency["p99_ms"], "missed": missed, "rate": rate,
-            "realtime": missed == 0 and rate >= 0.95 * TICK_HZ}
+    return {"p50": float(np.percentile(latencies, 50)), "p99": float(np.percentile(latencies, 99)), "missed": missed,
+            "rate": rate, "realtime": missed == 0 and rate >= 0.95 * TICK_HZ}
 
 
 def main() -> None:

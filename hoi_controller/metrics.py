@@ -161,6 +161,8 @@ def body_penetration(vertices: torch.Tensor | np.ndarray, scenes: SceneVolumes,
     (the edge of the known world is a wall), each distinct voxel once. A vertex counts only if
     every point within ``tolerance`` of it (the 8 corners of that cube) is solid, so MOB's own
     frames, whose vertices freed their voxels, score 0 whatever the rounding of their posing.
+    (The rollout's live per-step count, :func:`hoi_controller.rollout.penetrated_voxels`, samples
+    tubes around the skeleton instead of a posed mesh.)
     """
     verts = torch.as_tensor(vertices)
     rows = verts.shape[0]

@@ -110,7 +110,12 @@ def body_points(joints: torch.Tensor) -> torch.Tensor:
 
 def penetrated_voxels(volumes: SceneVolumes, volume_index: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
     """Distinct solid voxels ``[N]`` int64 of ``volumes`` holding the body points of ``joints [N, 22, 3]``
-    (:func:`body_points`; outside a volume counts as solid, as in every lookup)."""
+    (:func:`body_points`; outside a volume counts as solid, as in every lookup).
+
+    The live count every step reports (``StepResult.penetration``, hoi-serve's frames): tubes
+    around the skeleton, so no body mesh is posed per step. The paper's penetration metric is
+    :func:`hoi_controller.metrics.body_penetration` over the posed mesh's vertices, which
+    ``hoi-eval`` reports; the two count the same kind of thing but are not the same number."""
     flat = volumes.padded_flat(volume_index, body_points(joints))  # [N, P]
     rows, columns = volumes.solid[flat].nonzero(as_tuple=True)  # the few points in solid
     # a padded voxel's flat index is unique across the batch: (body, voxel) pairs as one key

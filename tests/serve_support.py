@@ -5,39 +5,22 @@ from __future__ import annotations
 
 import asyncio
 import json
-import threading
 import time
 from contextlib import contextmanager
-
-import uvicorn
 
 
 @contextmanager
 def running_server(app, ws_max_size: int = 16 << 20):
     """Serve ``app`` on 127.0.0.1 at a free port in a thread, as ``hoi-serve`` does (its listening
-    socket, its send buffer size); yields ``(host:port, server)``."""
-    from hoi_controller.serve.app import listening_socket, uvicorn_config
+    socket, its send buffer size; :func:`hoi_controller.serve.app.serving_in_thread`); yields
+    ``(host:port, server)``."""
+    from hoi_controller.serve.app import serving_in_thread
     from hoi_controller.serve.sessions import ServeLimits
 
     manager = getattr(app.state, "manager", None)
     limits = manager.limits if manager is not None else ServeLimits()
-    sock = listening_socket("127.0.0.1", 0, limits.send_buffer_bytes)
-    port = sock.getsockname()[1]
-    config = uvicorn_config(app, limits, ws_max_size=ws_max_size, lifespan="on", ws_ping_interval=None)
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        if time.monotonic() > deadline or not thread.is_alive():
-            raise RuntimeError("test server did not start")
-        time.sleep(0.02)
-    try:
-        yield f"127.0.0.1:{port}", server
-    finally:
-        server.should_exit = True
-        thread.join(timeout=20)
-        sock.close()
+    with serving_in_thread(app, limits, ws_max_size=ws_max_size, ws_ping_interval=None) as running:
+        yield running
 
 
 def recv_json(ws, timeout: float = 10.0, skip=("frame",)) -> dict:

@@ -12,7 +12,6 @@ import time
 import urllib.error
 import urllib.request
 import weakref
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from hoi_controller.serve.protocol import ProtocolError, parse_client
 from hoi_controller.serve.scenes import SceneCatalog
 from hoi_controller.serve.sessions import ServeLimits, SessionManager
 from hoi_controller.serve.ticker import Backend, Ticker
+from hoi_controller.trajectory import StepResult
 
 
 class FakeEngine:
@@ -49,9 +49,10 @@ class FakeEngine:
             self.fail_steps -= 1
             raise RuntimeError("engine broke")
         n = len(self.ids)
-        return SimpleNamespace(ids=np.asarray(self.ids), t=np.zeros(n), joints=np.zeros((n, 22, 3)),
-                               poses=np.zeros((n, 22, 3)), trans=np.zeros((n, 3)), reached=np.zeros(n, bool),
-                               done=np.zeros(n, bool), goal_distance=np.zeros(n), penetration=np.zeros(n))
+        return StepResult(ids=np.asarray(self.ids), t=np.zeros(n), joints=np.zeros((n, 22, 3)),
+                          poses=np.zeros((n, 22, 3)), trans=np.zeros((n, 3)), reached=np.zeros(n, bool),
+                          done=np.zeros(n, bool), goal_distance=np.zeros(n), penetration=np.zeros(n),
+                          goal_world=np.zeros((n, 5, 3)), goal_mask=np.zeros((n, 5), bool))
 
 
 def make_manager(engine: FakeEngine, hz: float = 50.0, **limits) -> SessionManager:
@@ -247,6 +248,32 @@ def test_healthz_is_not_ok_once_the_tick_loop_has_ended():
         while (reply := get(f"http://{address}/healthz"))[0] == 200 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert reply[0] == 503 and reply[1]["ok"] is False
+
+
+def test_load_clients_in_their_own_process_place_their_agents_and_count_every_frame():
+    from hoi_controller.serve.app import create_app
+    from hoi_controller.serve.loadgen import LoadClients
+    from tests.serve_support import running_server
+
+    engine = FakeEngine()
+    manager = make_manager(engine, hz=20.0)
+    with running_server(create_app(manager, token="s3cret")) as (address, _):
+        with LoadClients(address, 3, 2, 1.5) as refused:  # no token: the sessions fail, and say so
+            denied = refused.result(60)  # no "ready" line: the record comes first
+        assert denied["ready"] == 0 and denied["ticks"] == {} and len(denied["errors"]) == 3
+        assert all("HTTP 403" in e for e in denied["errors"]), denied["errors"]
+        assert engine.ids == []
+        with LoadClients(address, 3, 2, 1.5, token="s3cret") as load:
+            load.expect("ready", 60)
+            assert len(engine.ids) == 6  # 3 sessions x 2 agents, all placed before "ready"
+            first = manager.ticker.metrics.steps
+            load.expect("end", 30)
+            steps = manager.ticker.metrics.steps - first
+            record = load.result(60)
+    assert record["errors"] == [] and record["ready"] == 3 and record["close"] is None
+    for ticks in record["ticks"].values():  # every step's frame, each once
+        assert len(ticks) >= steps - 2 and len(set(ticks)) == len(ticks)
+    assert steps >= 15  # 1.5 s at 20 Hz, some slack for a loaded machine
 
 
 def test_a_60_m_triangle_is_refused_before_voxelizing():

@@ -3,7 +3,7 @@ tick, while a client that stops reading is dropped and the others keep their rat
 
 One test (it is long: 30 s of serving) that prints the step latency p50 / p99 / max. The server
 runs here (its metrics are read directly); the clients run in a process of their own
-(:mod:`tests.soak_clients`), as a game engine or a web page would, so that their frame parsing
+(:mod:`hoi_controller.serve.loadgen`), as a game engine or a web page would, so that their frame parsing
 does not hold this process's GIL. The stalled client is a real one: a socket with a small receive
 buffer whose owner never reads, so the server's writes to it back up until it is dropped (send
 queue full, or one send blocked for ``stall_seconds``). Every session must get every step's
@@ -13,19 +13,14 @@ frame; with ``MOB_SERVE_SOAK_STRICT=1`` no tick may be missed, otherwise at most
 
 from __future__ import annotations
 
-import json
 import os
-import queue
-import subprocess
-import sys
-import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from hoi_controller.serve.cli import build_server
+from hoi_controller.serve.loadgen import LoadClients
 from hoi_controller.serve.sessions import ServeLimits
 from tests.serve_support import running_server
 
@@ -48,27 +43,6 @@ def checkpoint(demo_store, tmp_path_factory):
     return save_policy(tmp_path_factory.mktemp("soak-policy") / "tiny.pt", load_stats([str(demo_store)]))
 
 
-def _lines(process) -> queue.Queue:
-    """The clients' output lines, read on a thread of their own (a bounded wait for each is a
-    ``get`` with a timeout, whatever the pipe's buffering)."""
-    lines: queue.Queue = queue.Queue()
-
-    def read():
-        for line in process.stdout:
-            lines.put(line.strip())
-
-    threading.Thread(target=read, daemon=True).start()
-    return lines
-
-
-def _line(lines: queue.Queue, timeout: float) -> str:
-    """The next line, or "" after ``timeout`` s."""
-    try:
-        return lines.get(timeout=timeout)
-    except queue.Empty:
-        return ""
-
-
 @pytest.mark.alone  # real time: a test on the other xdist worker would take the core the ticks need
 def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is_dropped(checkpoint):
     # small send buffers and a 2 s stall limit: the drop shows within the run even at a low frame rate
@@ -78,23 +52,14 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
     metrics = app.state.manager.ticker.metrics
     threads = torch.get_num_threads()
     torch.set_num_threads(os.cpu_count() or 1)  # alone on the machine: the engine may use every core, as hoi-serve does
-    root = Path(__file__).resolve().parent.parent
     try:
-        with running_server(app) as (address, _):
-            process = subprocess.Popen([sys.executable, "-m", "tests.soak_clients", address, str(SESSIONS), str(AGENTS),
-                                        str(SECONDS), str(STALLED_AGENTS)], cwd=root, stdout=subprocess.PIPE, text=True)
-            lines = _lines(process)
-            try:
-                started = _line(lines, 300)
-                assert started == "ready", f"the sessions could not all start: {started or 'no reply'}"
-                first = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps, len(metrics.latencies))
-                assert _line(lines, SECONDS + 60) == "end"
-                last = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps)
-                latencies = list(metrics.latencies)[first[3]:]
-                record = json.loads(_line(lines, 120) or "{}")
-            finally:
-                process.kill()
-                process.wait()
+        with running_server(app) as (address, _), LoadClients(address, SESSIONS, AGENTS, SECONDS, STALLED_AGENTS) as load:
+            load.expect("ready", 300)  # every session has its agents
+            first = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps, len(metrics.latencies))
+            load.expect("end", SECONDS + 60)
+            last = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps)
+            latencies = list(metrics.latencies)[first[3]:]
+            record = load.result(120)
     finally:
         torch.set_num_threads(threads)
     missed, engine, steps = (b - a for a, b in zip(first, last))

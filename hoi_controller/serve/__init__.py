@@ -6,4 +6,5 @@
 * :mod:`~hoi_controller.serve.sessions`: sessions, limits, bounded send queues;
 * :mod:`~hoi_controller.serve.app`: the FastAPI app (``/ws``, ``/``, ``/healthz``, ``/metrics``);
 * :mod:`~hoi_controller.serve.cli`: ``hoi-serve`` and ``hoi-view``.
+* :mod:`~hoi_controller.serve.loadgen`: load clients in a process of their own (soak test, bench).
 """

@@ -80,6 +80,34 @@ def uvicorn_config(app, limits, **overrides):
     return uvicorn.Config(app, **dict(options, **overrides))
 
 
+@contextlib.contextmanager
+def serving_in_thread(app, limits, host: str = "127.0.0.1", port: int = 0, **overrides):
+    """Serve ``app`` as ``hoi-serve`` does (its listening socket and uvicorn settings, lifespan
+    on) from a daemon thread of this process; yields ``("host:port", uvicorn.Server)`` once it
+    accepts connections and stops it on exit. For tests and benchmarks that read the server's
+    own state (``app.state.manager``) while clients load it; ``port`` 0 picks a free one."""
+    import threading
+    import time
+
+    import uvicorn
+
+    sock = listening_socket(host, port, limits.send_buffer_bytes)
+    server = uvicorn.Server(uvicorn_config(app, limits, **dict({"lifespan": "on"}, **overrides)))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="hoi-serve", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60
+    try:
+        while not server.started:
+            if time.monotonic() > deadline or not thread.is_alive():
+                raise ServeError(f"the server on {host}:{sock.getsockname()[1]} did not start")
+            time.sleep(0.02)
+        yield f"{host}:{sock.getsockname()[1]}", server
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+        sock.close()
+
+
 def _token_ok(expected: str | None, query: dict, headers) -> bool:
     if not expected:
         return True
