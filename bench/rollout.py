@@ -7,7 +7,9 @@ its own waypoint route. One step is :meth:`RolloutEngine.step` for all N agents 
 occupancy, network, field regulation, advance, goals, penetration); the table splits its time
 into occupancy, network, field and the rest. The baseline steps the same agents one at a
 time (one single-agent engine each, a Python loop), as a caller without batching would.
-Real time is 10 steps a second for every agent. On CUDA it adds N = 10,000.
+Real time is 10 steps a second for every agent. On CUDA it adds N = 10,000. With
+``--precision int8`` (CPU) the controller's linear layers are int8 (:mod:`hoi_controller.quantize`)
+and each row also times the float32 controller on the same agents, with the ratio.
 """
 
 from __future__ import annotations
@@ -131,6 +133,8 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--agents", default="")
     parser.add_argument("--naive-max", type=int, default=64, help="largest N also run as a per-agent loop")
+    parser.add_argument("--precision", default="float32", choices=["float32", "int8"],
+                        help="int8: quantized linear layers (CPU), float32 timed alongside")
     args = parser.parse_args()
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
@@ -139,14 +143,21 @@ def main() -> None:
     torch.manual_seed(0)
     controller = Controller(config.model).to(device).eval()
     policy = Policy(controller=controller, config=config, source=f"random {args.config} init", sha256="")
+    float32 = None
+    if args.precision == "int8":
+        from hoi_controller.quantize import int8_controller
+
+        float32, policy = policy, Policy(controller=int8_controller(controller), config=config,
+                                         source=policy.source, sha256="", precision="int8")
     scene = bench_scene()
     rng = np.random.default_rng(0)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"rollout step, config {args.config} ({controller.num_parameters() / 1e6:.1f} M parameters), noise on, "
-          f"field regulation on, {name}")
+          f"field regulation on, {args.precision}, {name}")
+    extra = " float32 ms/step | float32 / int8 |" if float32 else ""
     print("| N | ms/step | agent-steps/s | x real time | occupancy ms | network ms | field ms | other ms | "
-          "naive loop agent-steps/s | batched / naive |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "naive loop agent-steps/s | batched / naive |" + extra)
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if float32 else ""))
     for n in sizes:
         positions, headings = starts(n, rng)
         steps = max(2, min(20, 2000 // n))
@@ -157,9 +168,12 @@ def main() -> None:
         if n <= args.naive_max:
             naive_rate = n / time_naive(policy, scene, positions, headings, device, max(1, min(5, 200 // n)))
             naive, ratio = f"{naive_rate:,.0f}", f"{rate / naive_rate:.1f}x"
+        if float32:
+            base, _ = time_batched(engine_for(float32, scene, positions, headings, device), steps)
+            extra = f" {base * 1e3:.1f} | {base / seconds:.2f}x |"
         print(f"| {n:,} | {seconds * 1e3:.1f} | {rate:,.0f} | {rate / (10 * n):.2f} | {split['occupancy'] * 1e3:.1f} | "
               f"{split['network'] * 1e3:.1f} | {split['field'] * 1e3:.1f} | {split['other'] * 1e3:.1f} | "
-              f"{naive or 'not run'} | {ratio or '-'} |")
+              f"{naive or 'not run'} | {ratio or '-'} |" + extra)
     flops, rate = network_flops(controller, device), matmul_rate(device)
     print(f"network: {flops / 1e6:.1f} MFLOP per agent-step; this device's float32 matrix product runs at "
           f"{rate / 1e9:.1f} GFLOP/s, so the network alone keeps at most {rate / (10 * flops):,.0f} agents at "

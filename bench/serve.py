@@ -36,11 +36,15 @@ from hoi_controller.serve.sessions import ServeLimits, SessionManager
 from hoi_controller.serve.ticker import TICK_HZ, Backend, Ticker
 
 
-def fresh_policy(config_name: str, store: Path, device: torch.device) -> Policy:
+def fresh_policy(config_name: str, store: Path, device: torch.device, precision: str = "float32") -> Policy:
     config = load_config(None, [], preset=config_name)
     torch.manual_seed(0)
     controller = Controller(config.model, load_stats([str(store)])).to(device).eval()
-    return Policy(controller=controller, config=config, source=f"fresh {config_name}", sha256="")
+    if precision == "int8":
+        from hoi_controller.quantize import int8_controller
+
+        controller = int8_controller(controller)
+    return Policy(controller=controller, config=config, source=f"fresh {config_name}", sha256="", precision=precision)
 
 
 def engine_alone(policy: Policy, device, n: int, seconds: float) -> tuple[float, float]:
@@ -93,6 +97,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--store", type=Path, help="a MOB store with statistics (default: a small demo store)")
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--precision", default="float32", choices=["float32", "int8"],
+                        help="int8: the controller's linear layers quantized (CPU; hoi-serve --precision int8)")
     args = parser.parse_args()
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
                           ("cpu" if args.device == "auto" else args.device))
@@ -100,10 +106,10 @@ def main() -> None:
         from train_step import demo_store  # bench/ is on sys.path when this file runs as a script
 
         args.store = demo_store(Path(tempfile.mkdtemp(prefix="mob-serve-bench-")))
-    policy = fresh_policy(args.config, args.store, device)
+    policy = fresh_policy(args.config, args.store, device, args.precision)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
-    print(f"hoi-serve at {TICK_HZ:.0f} Hz, config {args.config} ({policy.controller.num_parameters() / 1e6:.1f} M "
-          f"parameters), {args.agents_per_session} agents per session, {args.seconds:.0f} s per row, {name}")
+    print(f"hoi-serve at {TICK_HZ:.0f} Hz, config {args.config} ({args.precision}), {args.agents_per_session} agents "
+          f"per session, {args.seconds:.0f} s per row, {name}")
     print(f"| {'agents':>6} | {'engine p50 ms':>13} | {'engine p99 ms':>13} | {'served p50 ms':>13} | "
           f"{'served p99 ms':>13} | {'served/engine p50':>17} | {'missed ticks':>12} | {'client Hz':>9} | real time |")
     print("|" + "|".join("-" * (w + 2) for w in (6, 13, 13, 13, 13, 17, 12, 9, 9)) + "|")

@@ -31,6 +31,8 @@ def evaluate(
     batch_size: Annotated[int, typer.Option(help="Clips rolled out at once.")] = 32,
     seed: Annotated[int, typer.Option(help="Seed of the controller's noise (batch b uses its own stream).")] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    precision: Annotated[str, typer.Option(help="float32, or int8: the checkpoints' linear layers quantized for CPU "
+                                                "inference (hoi_controller.quantize), to measure what that costs.")] = "float32",
     methods: Annotated[str, typer.Option(help="Comma-separated rows: gt, model, straight-line.")] = "gt,model,straight-line",
     baseline: Annotated[list[str] | None, typer.Option("--baseline", help="LABEL=CKPT or LABEL=ZOO_NAME: another checkpoint rolled out like the model (same clips and seeds), a row named LABEL (e.g. 'w/o FR=runs/nofr/checkpoints/step-0001000.pt'); repeat for several.")] = None,
     ablations: Annotated[bool, typer.Option(help="With a zoo name as --checkpoint, add a row for each ablation the zoo registers for it (hoi-zoo show NAME lists them).")] = True,
@@ -58,6 +60,12 @@ def evaluate(
     if dynamic and not checkpoint:
         typer.secho("error: --dynamic needs --checkpoint", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
+    from hoi_controller.quantize import PRECISIONS
+
+    if precision not in PRECISIONS:
+        typer.secho(f"error: --precision {precision!r}: choose from {', '.join(PRECISIONS)}", fg=typer.colors.RED,
+                    err=True)
+        raise typer.Exit(2)
     if batch_size < 1 or seconds <= 0:
         typer.secho("error: --batch-size and --seconds must be positive", fg=typer.colors.RED, err=True)
         raise typer.Exit(2)
@@ -71,7 +79,7 @@ def evaluate(
     try:
         report = run(checkpoint, shards, out, split=split, clips=clips, batch_size=batch_size, seconds=seconds,
                      seed=seed, device=device, methods=chosen, progress=progress, plots=plots, log=typer.echo,
-                     baselines=others, ablations=ablations)
+                     baselines=others, ablations=ablations, precision=precision)
     except (PolicyError, EvalError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         usage = isinstance(exc, (PolicyError, EvalUsageError)) or "--checkpoint" in str(exc)
@@ -88,7 +96,7 @@ def evaluate(
         from hoi_controller.policy import load_policy
 
         try:
-            result = dynamic_eval(load_policy(checkpoint, device=device), dynamic, dynamic_agents, dynamic_seconds,
+            result = dynamic_eval(load_policy(checkpoint, device=device, precision=precision), dynamic, dynamic_agents, dynamic_seconds,
                                   seed=seed, device=device, progress=progress)
         except MobError as exc:
             typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)

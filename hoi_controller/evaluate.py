@@ -115,7 +115,7 @@ def row_order(rows) -> list[str]:
     return sorted(rows, key=lambda r: ROW_RANK.get(r, 1.5))
 
 
-def _load_baselines(baselines: list[Baseline], device) -> dict[str, object]:
+def _load_baselines(baselines: list[Baseline], device, precision: str = "float32") -> dict[str, object]:
     """label -> policy of every baseline, all loaded before any clip is read; a checkpoint that
     does not load is one :class:`~hoi_controller.policy.PolicyError` naming the label."""
     from hoi_controller.policy import PolicyError, load_policy
@@ -133,7 +133,7 @@ def _load_baselines(baselines: list[Baseline], device) -> dict[str, object]:
     policies = {}
     for b in baselines:
         try:
-            policy = load_policy(b.source, device=device or "cpu")
+            policy = load_policy(b.source, device=device or "cpu", precision=precision)
         except PolicyError as exc:
             raise PolicyError(f"--baseline {b.label}={b.source}: {exc}") from None
         if b.ablation is not None:  # the registry's config was checked; the weights' own must agree
@@ -385,13 +385,14 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
              batch_size: int = 32, seconds: float = GENERATE_SECONDS, seed: int = 0, device=None,
              methods: tuple[str, ...] = METHODS, body_model: str = "mannequin", model_dir: str | None = None,
              progress: bool = True, plots: bool = True, log=print, baselines: list[Baseline] = (),
-             ablations: bool = True) -> dict:
+             ablations: bool = True, precision: str = "float32") -> dict:
     """Run the protocol and write ``out/metrics.json``, ``out/table.md`` (and plots); the report dict.
 
     ``baselines``: other checkpoints, each a row rolled out like the model; with ``ablations``
     and a zoo name as ``checkpoint`` (model row on), the zoo's registered ablations of it are
     added (:func:`zoo_ablations`; an explicit baseline of the same label takes its place). Every
-    checkpoint is loaded before any clip is read."""
+    checkpoint is loaded before any clip is read, at ``precision`` (``int8``: CPU inference with
+    int8 linear layers, :mod:`hoi_controller.quantize`; its batches are kept apart from float32's)."""
     from tqdm import tqdm
 
     from mob_builder.body import load_body_model
@@ -413,8 +414,8 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
     if "model" in methods:
         from hoi_controller.policy import load_policy
 
-        policy = load_policy(checkpoint, device=device or "cpu")
-    others = _load_baselines(baselines, device)
+        policy = load_policy(checkpoint, device=device or "cpu", precision=precision)
+    others = _load_baselines(baselines, device, precision)
     from mob_builder.store.reader import MobStore
 
     opened, store_records = [], []
@@ -431,6 +432,8 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
     # what every row shares; each row's own identity (label, checkpoint) names its folder below
     settings = {"stores": store_records, "split": split, "clips": len(selected), "batch_size": batch_size,
                 "seconds": seconds, "seed": seed, "body_model": body_model, "batches": 2}
+    if precision != "float32":  # float32 keeps the key earlier reports' batches were written under
+        settings["precision"] = precision
     key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     policies = {**({"model": policy} if policy else {}), **others}
     rows_run = row_order([*methods, *others])
@@ -485,7 +488,7 @@ def evaluate(checkpoint: str | None, stores: list[str], out: Path, split: str = 
         "baselines": {b.label: {"source": b.source, "sha256": others[b.label].sha256, "ablation": b.ablation}
                       for b in baselines},
         "stores": store_records, "split": split, "clips": len(selected), "seed": seed, "seconds": seconds,
-        "protocol": {"clip_seconds": CLIP_SECONDS, "fps": CONTROLLER_FPS, "success_radius_m": SUCCESS_RADIUS},
+        "precision": precision, "protocol": {"clip_seconds": CLIP_SECONDS, "fps": CONTROLLER_FPS, "success_radius_m": SUCCESS_RADIUS},
         "rows": {m: {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in rows[m].items()}
                  for m in rows_run},
         "per_clip": per_method,
@@ -524,7 +527,8 @@ def markdown_table(report: dict, name: str = "") -> str:
             f", the zoo's {b['ablation']!r} ablation of the model" if b.get("ablation") else "") + ".")
     lines.append(f"{report['clips']} clips of {report['protocol']['clip_seconds']:g} s from the {report['split']} split "
                  f"of {', '.join(Path(s['store']).name for s in report['stores'])}; {report['seconds']:g} s generated; "
-                 "DT cm, Time s (successful clips), FS %, PEN voxels per frame, ERP m.")
+                 "DT cm, Time s (successful clips), FS %, PEN voxels per frame, ERP m."
+                 + (f" Checkpoints run in {report['precision']}." if report.get("precision", "float32") != "float32" else ""))
     return "\n".join(lines)
 
 

@@ -242,7 +242,8 @@ class Controller(nn.Module):
         """
         layer = self.occupancy_embed
         if (torch.is_grad_enabled() or occupancy.device.type != "cpu" or occupancy.dtype != torch.bool
-                or occupancy.shape[0] > SPARSE_EMBED_ROWS or self.config.d_model < SPARSE_EMBED_WIDTH):
+                or occupancy.shape[0] > SPARSE_EMBED_ROWS or self.config.d_model < SPARSE_EMBED_WIDTH
+                or not isinstance(layer, nn.Linear)):  # an int8 layer (hoi_controller.quantize) has no float columns
             return layer(occupancy.to(like.dtype))
         columns = self._weight_columns()  # [15625, d] contiguous, and their sum [d]
         flip = occupancy.sum(dim=1) * 2 > occupancy.shape[1]  # [B] mostly solid: sum the free cells

@@ -38,7 +38,8 @@ class Policy:
     ``source``: the path (or name) it was loaded from; ``sha256``: hex digest of that file;
     ``soft_contacts``: the foot-contact rule of the windows it was trained on was "soft" (the
     authors' 1 / 0.5 / 0; "hard" or unrecorded: 0 / 1), which inference uses for start states and
-    for the contacts :func:`~mob_builder.canonical.features.advance` recomputes.
+    for the contacts :func:`~mob_builder.canonical.features.advance` recomputes. ``precision``:
+    ``float32``, or ``int8`` (linear layers quantized for CPU inference, :mod:`hoi_controller.quantize`).
     """
 
     controller: Controller
@@ -46,6 +47,7 @@ class Policy:
     source: str
     sha256: str
     soft_contacts: bool = False
+    precision: str = "float32"
 
     @property
     def device(self) -> torch.device:
@@ -60,16 +62,23 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def load_policy(source: str | Path, device: str | torch.device = "cpu") -> Policy:
+def load_policy(source: str | Path, device: str | torch.device = "cpu", precision: str = "float32") -> Policy:
     """The policy at ``source``, on ``device`` (eval mode, no grad): a training checkpoint
     (``.pt``), a weights file (``.safetensors``, :mod:`hoi_controller.zoo.weights`) or the name
     of a zoo model (``demo-tiny``: its verified weights, downloaded first when not local).
+    ``precision`` ``int8`` quantizes its linear layers for CPU inference (:mod:`hoi_controller.quantize`).
 
     Raises :class:`PolicyError` (naming the file) for a missing or oversized file, a file that
     is not a readable hoi-train checkpoint or weights file, one of another feature layout, or
     one whose config or weights do not make a controller; a zoo name whose weights fail their
     sha256 check raises the zoo's error as a :class:`PolicyError`.
     """
+    from hoi_controller.quantize import PRECISIONS, int8_controller
+
+    if precision not in PRECISIONS:
+        raise PolicyError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision == "int8" and torch.device(device).type != "cpu":
+        raise PolicyError(f"precision int8 runs on the CPU, not on {device}: use float32 there")
     path = Path(source)
     name = None
     if not path.exists():
@@ -93,9 +102,11 @@ def load_policy(source: str | Path, device: str | torch.device = "cpu") -> Polic
         raise PolicyError(f"{path}: cannot move the controller to {device}: {exc}") from None
     for p in controller.parameters():
         p.requires_grad_(False)
+    if precision == "int8":
+        controller = int8_controller(controller)
     rules = set(contact_rule.split("+")) - {""}
     return Policy(controller=controller, config=config, source=name or str(path), sha256=file_sha256(path),
-                  soft_contacts=rules == {"soft"})
+                  soft_contacts=rules == {"soft"}, precision=precision)
 
 
 def _from_weights(path: Path) -> tuple[Controller, Config, str]:

@@ -184,6 +184,30 @@ def test_baseline_rows_roll_out_like_the_model_and_resume_per_row(demo_store, ti
     assert len(unchanged) == len(kept) and len(list((out / "batches").rglob("batch-*.json"))) == len(kept) + 1
 
 
+def test_int8_precision_is_recorded_and_keeps_its_batches_apart(demo_store, tiny_checkpoint, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from hoi_controller.cli_eval import app
+
+    out = tmp_path / "report"
+    runs = {}
+    for precision in ("float32", "int8"):
+        result = CliRunner().invoke(app, eval_args(out, demo_store, "--checkpoint", str(tiny_checkpoint),
+                                                   "--methods", "model", "--precision", precision))
+        assert result.exit_code == 0, result.output
+        runs[precision] = json.loads((out / "metrics.json").read_text())
+    assert runs["float32"]["precision"] == "float32" and runs["int8"]["precision"] == "int8"
+    assert "Checkpoints run in int8." in (out / "table.md").read_text()
+    # not the float32 batches read back: rolled out anew, in a settings folder of its own
+    assert runs["int8"]["per_clip"]["model"] != runs["float32"]["per_clip"]["model"]
+    assert len(list((out / "batches").iterdir())) == 2
+    bad = CliRunner().invoke(app, eval_args(out, demo_store, "--checkpoint", str(tiny_checkpoint),
+                                            "--precision", "fp16"))
+    assert bad.exit_code == 2 and "--precision 'fp16': choose from float32, int8" in bad.output
+
+
 @pytest.mark.parametrize("value, message", [
     ("nolabel", "expected LABEL=CKPT"), ("=x.pt", "expected LABEL=CKPT"), ("lbl=", "expected LABEL=CKPT"),
     ("model=x.pt", "built-in rows"), ("GT=x.pt", "built-in rows"),

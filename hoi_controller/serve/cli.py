@@ -23,8 +23,8 @@ def _fail(message: str) -> None:
 
 
 def build_server(checkpoint: str, device: str = "cpu", store: str | None = None, token: str | None = None,
-                 limits=None, seed: int = 0):
-    """The FastAPI app serving ``checkpoint`` (path or zoo name) on ``device``."""
+                 limits=None, seed: int = 0, precision: str = "float32"):
+    """The FastAPI app serving ``checkpoint`` (path or zoo name) on ``device`` at ``precision``."""
     from hoi_controller.policy import load_policy
     from hoi_controller.serve.app import create_app
     from hoi_controller.serve.scenes import SceneCatalog
@@ -32,7 +32,7 @@ def build_server(checkpoint: str, device: str = "cpu", store: str | None = None,
     from hoi_controller.serve.ticker import Backend, Ticker
 
     limits = limits or ServeLimits()
-    policy = load_policy(checkpoint, device=device)
+    policy = load_policy(checkpoint, device=device, precision=precision)
     ticker = Ticker(Backend.from_policy(policy, device=device, seed=seed), on_step=lambda *_: None)
     catalog = SceneCatalog(store, max_mesh_bytes=limits.max_mesh_bytes, max_scene_voxels=limits.max_scene_voxels)
     return create_app(SessionManager(ticker, catalog, limits), token=token)
@@ -44,6 +44,9 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to bind; beyond loopback a --token is required.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port.")] = 8765,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    precision: Annotated[str, typer.Option(help="float32, or int8 (CPU only): the controller's linear layers "
+                                                "quantized, about 1.4x less network time for a ~2 % change "
+                                                "of its output (README \"hoi-serve\").")] = "float32",
     max_agents: Annotated[int, typer.Option(help="Most agents over all sessions.")] = 4096,
     max_sessions: Annotated[int, typer.Option(help="Most concurrent sessions.")] = 64,
     agents_per_session: Annotated[int, typer.Option(help="Most agents one session may place.")] = 64,
@@ -69,14 +72,15 @@ def serve(
     limits = ServeLimits(max_agents=max_agents, max_sessions=max_sessions, max_agents_per_session=agents_per_session)
     try:
         check_bind(host, token)
-        app = build_server(checkpoint, device=device, store=store, token=token, limits=limits)
+        app = build_server(checkpoint, device=device, store=store, token=token, limits=limits, precision=precision)
     except MobError as exc:
         _fail(str(exc))
     try:
         sock = listening_socket(host, port, limits.send_buffer_bytes)
     except OSError as exc:
         _fail(f"cannot listen on {host}:{port}: {exc.strerror or exc}")
-    typer.echo(f"hoi-serve: {checkpoint} on {device}; viewer at http://{host}:{port}/")
+    typer.echo(f"hoi-serve: {checkpoint} on {device}" + (f" ({precision})" if precision != "float32" else "")
+               + f"; viewer at http://{host}:{port}/")
     uvicorn.Server(uvicorn_config(app, limits, ws_per_message_deflate=compress)).run(sockets=[sock])
 
 
