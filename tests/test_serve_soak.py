@@ -7,8 +7,9 @@ runs here (its metrics are read directly); the clients run in a process of their
 does not hold this process's GIL. The stalled client is a real one: a socket with a small receive
 buffer whose owner never reads, so the server's writes to it back up until it is dropped (send
 queue full, or one send blocked for ``stall_seconds``). Every session must get every step's
-frame; with ``MOB_SERVE_SOAK_STRICT=1`` no tick may be missed, otherwise at most a quarter
-(:data:`MISSED_BOUND`: what this machine's slower phases need, README "hoi-serve").
+frame; no tick may be missed when the median step leaves half the tick free (or with
+``MOB_SERVE_SOAK_STRICT=1``), otherwise at most a quarter (:data:`MISSED_BOUND`: what a slower
+machine's slow phases needed, README "Measured figures").
 """
 
 from __future__ import annotations
@@ -22,16 +23,20 @@ import torch
 from hoi_controller.serve.cli import build_server
 from hoi_controller.serve.loadgen import LoadClients
 from hoi_controller.serve.sessions import ServeLimits
+from hoi_controller.serve.ticker import TICK_HZ
 from tests.serve_support import running_server
 
 SESSIONS = int(os.environ.get("MOB_SERVE_SOAK_SESSIONS", "32"))
 AGENTS = int(os.environ.get("MOB_SERVE_SOAK_AGENTS", "4"))
 SECONDS = float(os.environ.get("MOB_SERVE_SOAK_SECONDS", "30"))
 STALLED_AGENTS = 4
-#: MOB_SERVE_SOAK_STRICT=1: no tick may be missed (the issue's acceptance). Without it at most this
-#: fraction may be: the engine's step for 128 agents on this 2-core machine takes 55-75 ms (p50)
-#: as the machine's speed varies by about 1.5x, and its slower phases miss ticks (README).
+#: No tick may be missed (the issue's acceptance) with MOB_SERVE_SOAK_STRICT=1, or whenever the
+#: run's median step took under STRICT_STEP of a tick: with that much headroom a missed tick is the
+#: server's fault. Otherwise at most MISSED_BOUND of them may be: on a slower 2-core machine (Zen 1)
+#: the step for 128 agents took 47-75 ms (p50) as its speed varied, and its slow phases missed
+#: ticks (README "Measured figures").
 STRICT = os.environ.get("MOB_SERVE_SOAK_STRICT") == "1"
+STRICT_STEP = 0.5
 MISSED_BOUND = 0.25
 
 
@@ -75,8 +80,8 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
         got = record["ticks"][str(i)]
         assert len(got) >= steps - 2, (i, len(got), steps)
         assert len(set(got)) == len(got)
-    if STRICT:  # the issue's acceptance: not one tick missed
-        assert missed == 0, f"{missed} ticks missed ({engine} by the engine's own overruns)"
+    if STRICT or p50 < STRICT_STEP * 1000.0 / TICK_HZ:  # the issue's acceptance: not one tick missed
+        assert missed == 0, f"{missed} ticks missed ({engine} by the engine's own overruns), step p50 {p50:.1f} ms"
     # a server that falls behind, stalls or steps far slower than it should fails here too
     assert missed <= MISSED_BOUND * 10 * SECONDS, f"{missed} ticks missed ({engine} by the engine's own overruns)"
     assert steps >= (1 - MISSED_BOUND) * 10 * SECONDS
