@@ -136,8 +136,10 @@ def main() -> None:
     parser.add_argument("--precision", default="float32", choices=["float32", "int8"],
                         help="int8: quantized linear layers (CPU), float32 timed alongside")
     args = parser.parse_args()
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
+    cuda = torch.cuda.is_available() and args.precision == "float32"  # int8 runs on the CPU
+    device = torch.device(("cuda" if cuda else "cpu") if args.device == "auto" else args.device)
+    if args.precision == "int8" and device.type != "cpu":
+        parser.error("--precision int8 runs on the CPU")
     sizes = [int(v) for v in args.agents.split(",") if v] or ([1, 64, 1024] + ([10_000] if device.type == "cuda" else []))
     config = load_config(None, [], preset=args.config)
     torch.manual_seed(0)

@@ -67,8 +67,8 @@ def engine_alone(policy: Policy, device, n: int, seconds: float) -> tuple[float,
 
 def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> dict:
     """A real server (this process) under ``n`` agents of load clients (a process of their own)."""
-    sessions = -(-n // per_session)
-    limits = ServeLimits(max_agents=sessions * per_session, max_sessions=sessions + 2,
+    sessions = n // per_session
+    limits = ServeLimits(max_agents=n, max_sessions=sessions + 2,
                          max_agents_per_session=per_session)
     ticker = Ticker(Backend(lambda: RolloutEngine(policy, device=device, seed=0), standing_start), on_step=None)
     metrics = ticker.metrics
@@ -76,10 +76,10 @@ def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> 
     with serving_in_thread(app, limits, ws_ping_interval=None) as (address, _), \
             LoadClients(address, sessions, per_session, seconds) as load:
         load.expect("ready", 600)
-        missed, first = metrics.missed_ticks, len(metrics.latencies)
+        missed, first = metrics.missed_ticks, metrics.steps
         load.expect("end", seconds + 120)
-        missed = metrics.missed_ticks - missed
-        latencies = np.asarray(list(metrics.latencies)[first:]) * 1e3
+        missed, steps = metrics.missed_ticks - missed, metrics.steps - first
+        latencies = np.asarray(list(metrics.latencies)[-steps:] if steps else [np.nan]) * 1e3  # a bounded deque
         record = load.result(120)
     if record["errors"]:
         raise RuntimeError(f"{n} agents: {record['errors'][:3]}")
@@ -100,8 +100,14 @@ def main() -> None:
     parser.add_argument("--precision", default="float32", choices=["float32", "int8"],
                         help="int8: the controller's linear layers quantized (CPU; hoi-serve --precision int8)")
     args = parser.parse_args()
-    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
-                          ("cpu" if args.device == "auto" else args.device))
+    counts = [int(v) for v in args.agents.split(",")]
+    if any(n < 1 or n % args.agents_per_session for n in counts):
+        parser.error(f"--agents: every count must be a positive multiple of --agents-per-session "
+                     f"({args.agents_per_session})")
+    cuda = torch.cuda.is_available() and args.precision == "float32"  # int8 runs on the CPU
+    device = torch.device(("cuda" if cuda else "cpu") if args.device == "auto" else args.device)
+    if args.precision == "int8" and device.type != "cpu":
+        parser.error("--precision int8 runs on the CPU")
     if args.store is None:
         from train_step import demo_store  # bench/ is on sys.path when this file runs as a script
 
@@ -114,7 +120,7 @@ def main() -> None:
           f"{'served p99 ms':>13} | {'served/engine p50':>17} | {'missed ticks':>12} | {'client Hz':>9} | real time |")
     print("|" + "|".join("-" * (w + 2) for w in (6, 13, 13, 13, 13, 17, 12, 9, 9)) + "|")
     best = 0
-    for n in [int(v) for v in args.agents.split(",")]:
+    for n in counts:
         e50, e99 = engine_alone(policy, device, n, min(args.seconds, 3.0))
         s = served(policy, device, n, args.agents_per_session, args.seconds)
         best = n if s["realtime"] else best

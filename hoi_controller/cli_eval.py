@@ -74,8 +74,8 @@ def evaluate(
     except EvalUsageError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "auto":  # int8 runs on the CPU
+        device = "cuda" if torch.cuda.is_available() and precision == "float32" else "cpu"
     try:
         report = run(checkpoint, shards, out, split=split, clips=clips, batch_size=batch_size, seconds=seconds,
                      seed=seed, device=device, methods=chosen, progress=progress, plots=plots, log=typer.echo,

@@ -608,8 +608,8 @@ def dynamic_eval(policy, scene_source: str = "revolving-door", agents: int = 4, 
     is their root ``DOOR_APPROACH`` m past the axis. Collisions use the same body-vertex count as
     PEN (:func:`~hoi_controller.metrics.body_penetration`) against the scene at each step's time.
     A collision is counted when it starts (a step colliding after one that did not).
-    Returns ``{"agents", "seconds", "pass_rate" (%), "collisions_per_s", "time_to_pass" (s, mean
-    over agents that passed; None if none), "per_agent": [...]}``.
+    Returns ``{"scene", "unit" (m: collisions count voxels of it), "agents", "seconds", "pass_rate" (%),
+    "collisions_per_s", "time_to_pass" (s, mean over agents that passed; None if none), "per_agent": [...]}``.
     """
     from hoi_controller.rollout import RolloutEngine
     from hoi_controller.starts import standing_start
@@ -646,7 +646,7 @@ def dynamic_eval(policy, scene_source: str = "revolving-door", agents: int = 4, 
                   "collision_steps": int(collisions[n].sum())} for n in range(agents)]
     duration = (steps - 1) / CONTROLLER_FPS
     onsets = collisions[:, 1:] & ~collisions[:, :-1]  # a collision is counted once, when it starts
-    return {"scene": scene_source, "agents": agents, "seconds": duration,
+    return {"scene": scene_source, "unit": float(scene.unit), "agents": agents, "seconds": duration,
             "pass_rate": 100.0 * float(passed.mean()),
             "collisions_per_s": float(onsets.sum() / agents / duration) if duration > 0 else 0.0,
             "time_to_pass": float(np.mean([a["time_to_pass"] for a in per_agent if a["passed"]])) if passed.any()

@@ -77,7 +77,7 @@ def load_policy(source: str | Path, device: str | torch.device = "cpu", precisio
 
     if precision not in PRECISIONS:
         raise PolicyError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
-    if precision == "int8" and torch.device(device).type != "cpu":
+    if precision == "int8" and str(device) != "cpu":
         raise PolicyError(f"precision int8 runs on the CPU, not on {device}: use float32 there")
     path = Path(source)
     name = None

@@ -1,20 +1,21 @@
-"""Int8 inference on CPUs: the controller's linear layers as dynamically quantized int8.
+"""Int8 inference on CPUs: the controller's heavy linear layers as dynamically quantized int8.
 
-:func:`int8_controller` copies a float32 :class:`~hoi_controller.model.Controller` with every
-``nn.Linear`` (the input embeddings, the occupancy embedding, the feed-forward layers and the
-head) replaced by PyTorch's dynamic int8 linear: weights quantized once per output channel,
-activations per call, int8 products accumulated in int32 (fbgemm/oneDNN kernels, AVX2 and
-newer). The attention projections stay float32 (``nn.MultiheadAttention`` keeps its own
-weights), as do layer norms, the normalisation statistics and field regulation.
+:func:`int8_controller` copies a float32 :class:`~hoi_controller.model.Controller` with the
+occupancy embedding and the feed-forward layers (:func:`quantized_layers`: most of its
+arithmetic) replaced by PyTorch's dynamic int8 linear: weights quantized once per output channel,
+activations once per call for the whole batch, int8 products accumulated in int32 (fbgemm/oneDNN
+kernels, AVX2 and newer). The input embeddings, the attention projections, the head, layer norms,
+the normalisation statistics and field regulation stay float32.
 
 What it buys and costs (README "Measured figures"; 2-core Zen 3): the paper config's network
-alone runs 1.3-1.4x faster at 64 agents, a whole engine step 1.1-1.3x (``bench/rollout.py
---precision int8``), which took ``hoi-serve`` at 64 paper-config agents from 4-5 missed ticks in
-5 s to none (``bench/serve.py``). One step's output moves by about 2 % (relative RMS) against
-float32 for the same inputs and noise; over 10 s rollouts of demo-tiny, ``hoi-eval --precision
-int8`` moved the figures about as much as another noise seed does. It is an inference option
-for serving many agents on a CPU (``--precision int8``); training, GPUs and the zoo's registered
-metrics are float32.
+runs 1.3-1.7x faster (batch 1 to 128), and one step's output moves by about 0.6 % (relative
+RMS) against float32 for the same inputs and noise; over 10 s rollouts of demo-tiny, ``hoi-eval
+--precision int8`` moved the mean figures of three seeds by less than float32's own range over
+those seeds (DT 247 against 226 cm, range 202-239), all a little worse. One agent's inputs
+can coarsen the others' int8 arithmetic only within the bound a layer norm sets (a goal 10 km
+away moves the other rows about as much as int8 itself does; with every linear layer int8 it
+moved them by 65 %). It is an inference option for serving many agents on a CPU (``--precision int8``);
+training, GPUs and the zoo's registered metrics are float32.
 """
 
 from __future__ import annotations
@@ -31,20 +32,37 @@ from hoi_controller.model import Controller
 PRECISIONS = ("float32", "int8")
 
 
+def quantized_layers(controller: Controller) -> list[str]:
+    """Names of the linear layers :func:`int8_controller` makes int8: those whose inputs are bounded
+    whatever the agents do, because one activation scale serves the whole batch (every agent of
+    every session in ``hoi-serve``): the occupancy embedding (0/1 cells) and the feed-forward
+    layers of the encoder and decoder (after a layer norm). The embeddings of state, history and
+    goal and the head see raw inputs (a goal 10 km away) and stay float32, so that no agent's
+    input can coarsen another's arithmetic."""
+    names = ["occupancy_embed"] if getattr(controller, "occupancy_embed", None) is not None else []
+    for i, layer in enumerate(controller.encoder.layers):
+        names += [f"encoder.layers.{i}.linear1", f"encoder.layers.{i}.linear2"]
+    for i, layer in enumerate(controller.decoder):
+        names += [f"decoder.{i}.ff.{k}" for k, m in enumerate(layer.ff) if isinstance(m, nn.Linear)]
+    return names
+
+
 def int8_controller(controller: Controller) -> Controller:
-    """A copy of ``controller`` (float32, CPU) in eval mode with its linear layers dynamic int8."""
+    """A copy of ``controller`` (float32, CPU) in eval mode with :func:`quantized_layers` dynamic int8."""
     from torch.ao.quantization import per_channel_dynamic_qconfig, quantize_dynamic
 
     device = next(controller.parameters()).device
     if device.type != "cpu":
         raise ValueError(f"int8 inference runs on the CPU; the controller is on {device}")
     source = copy.deepcopy(controller).eval()
+    source.__dict__.pop("_columns_cache", None)  # the float embedding's columns: int8 never reads them
     with torch.no_grad(), warnings.catch_warnings():
         # torch.ao's eager quantization is deprecated in favour of torchao, whose CPU int8 path needs
         # torch.compile to be fast; the pinned torch has it, and tests/test_quantize.py notices if not
         warnings.simplefilter("ignore", DeprecationWarning)
         warnings.filterwarnings("ignore", message=".*quantized tensor creation functions.*")
-        out = quantize_dynamic(source, {nn.Linear: per_channel_dynamic_qconfig}, dtype=torch.qint8)
+        spec = {name: per_channel_dynamic_qconfig for name in quantized_layers(source)}
+        out = quantize_dynamic(source, spec, dtype=torch.qint8)
     for layer in out.encoder.layers:
         # the encoder layer's fused fast path reads ``linear1.weight`` as a tensor, which a quantized
         # linear does not have: take the plain path (same result, the quantized feed-forward)

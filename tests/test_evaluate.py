@@ -113,7 +113,7 @@ def test_revolving_door_run_reports_passage_and_collisions(body):
     from hoi_controller.policy import load_policy
 
     result = dynamic_eval(load_policy("demo-tiny"), "revolving-door", agents=2, seconds=0.5, body=body)
-    assert result["seconds"] == pytest.approx(0.5) and result["agents"] == 2
+    assert result["seconds"] == pytest.approx(0.5) and result["agents"] == 2 and result["unit"] == 0.04
     # 3 m before the door's axis, nobody gets 1.8 m past it in half a second
     assert result["pass_rate"] == 0.0 and result["time_to_pass"] is None
     assert all(0 <= a["collision_steps"] <= 6 for a in result["per_agent"])

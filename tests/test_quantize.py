@@ -44,9 +44,39 @@ def test_int8_controller_is_the_float_one_within_a_few_percent(rows):
     assert y8.shape == y32.shape == (rows, 284) and torch.isfinite(y8).all()
     assert torch.equal(y8, again)  # deterministic for the same inputs
     error = float((y8 - y32).norm() / y32.norm())
-    assert 1e-4 < error < 0.05, error  # quantized (not the float path), and close
+    assert 1e-4 < error < 0.02, error  # quantized (not the float path), and close
     # the controller's own noise moves its output far more than quantization does
     assert error < 0.5 * float((other - y32).norm() / y32.norm())
+
+
+def test_one_agents_extreme_inputs_barely_move_the_others():
+    """One activation scale serves the whole batch (every session's agents in hoi-serve): only
+    layers whose inputs are bounded (0/1 cells, layer-norm outputs) are int8, so a goal 10 km
+    away in one row changes the other rows by no more than int8 itself does."""
+    config = load_config(None, [], preset="tiny")
+    torch.manual_seed(0)
+    float32 = Controller(config.model).eval()
+    int8 = int8_controller(float32)
+    batch = inputs(8, config.model.noise_dim, seed=1)
+    far = dict(batch, goal=batch["goal"].clone(), x=batch["x"].clone())
+    far["goal"][0], far["x"][0] = 1e4, 1e3
+    with torch.inference_mode():
+        y32, y8, y8_far = float32(**batch), int8(**batch), int8(**far)
+    rest = slice(1, None)
+    quantization = float((y8[rest] - y32[rest]).norm() / y32[rest].norm())
+    coupling = float((y8_far[rest] - y8[rest]).norm() / y8[rest].norm())
+    assert coupling < 3 * quantization < 0.05, (coupling, quantization)  # every linear layer int8: 0.65
+
+
+def test_hoi_serve_serves_the_int8_policy(demo_store, tmp_path):
+    from hoi_controller.data import load_stats
+    from hoi_controller.serve.cli import build_server
+
+    path = save_policy(tmp_path / "tiny.pt", load_stats([str(demo_store)]))
+    app = build_server(str(path), precision="int8")
+    engine = app.state.manager.ticker.backend.make_engine()
+    assert engine.policy.precision == "int8" and is_int8(engine.policy.controller)
+    assert not is_int8(build_server(str(path)).state.manager.ticker.backend.make_engine().policy.controller)
 
 
 def test_load_policy_int8_runs_the_engine_and_refuses_what_it_cannot_do(demo_store, tmp_path):
@@ -65,5 +95,6 @@ def test_load_policy_int8_runs_the_engine_and_refuses_what_it_cannot_do(demo_sto
     assert 0 < drift < 0.05  # metres after half a second, same seed: close, and not the same computation
     with pytest.raises(PolicyError, match="precision 'int4' is not one of float32, int8"):
         load_policy(path, precision="int4")
-    with pytest.raises(PolicyError, match="precision int8 runs on the CPU, not on cuda"):
-        load_policy(path, device="cuda", precision="int8")
+    for device in ("cuda", "gpu"):  # refused before any device is made (a bad name included)
+        with pytest.raises(PolicyError, match=f"precision int8 runs on the CPU, not on {device}"):
+            load_policy(path, device=device, precision="int8")

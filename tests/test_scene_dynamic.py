@@ -125,6 +125,11 @@ def test_saved_dynamic_scene_loads_without_the_sources(tmp_path, doors):
     (lambda s: s.update(unit="fine"), r"bad\.yaml: unit: expected a number, got 'fine'"),
     (lambda s: s.update(floor="ground"), r"floor 'ground' is not 'auto', 'none' or a finite height"),
     (lambda s: s.update(floor=float("inf")), r"floor inf is not 'auto', 'none' or a finite height"),
+    (lambda s: s.update(unit=10 ** 400), r"unit: expected a number, got 1000000000"),
+    (lambda s: s["moving"][2]["box"].update(max=[1, 1, 10 ** 400]), r"moving\[2\]\.box\.max: expected 3 numbers"),
+    (lambda s: s["moving"][0].update(translate=[True, 0, 0]), r"moving\[0\]\.translate: expected 3 numbers"),
+    (lambda s: s.update({1: "x", "colour": "y"}), r"unknown key\(s\) \['colour', 1\]"),
+    (lambda s: s["moving"][0]["motion"]["rotate"].update(phase_deg="a"), r"rotate\.phase_deg: expected a number"),
 ])
 def test_bad_yaml_scenes_name_the_file_and_the_problem(tmp_path, change, message):
     spec = doors_spec()
@@ -141,7 +146,11 @@ def test_a_yaml_scene_keeps_its_own_unit_unless_one_is_given(tmp_path):
     path.write_text(yaml.safe_dump(doors_spec(unit=0.08)))
     assert load_scene_source(path).unit == 0.08
     assert load_scene_source(path, unit=0.05).unit == 0.05
-    assert load_scene_source("revolving-door").unit == 0.04
+    spec = doors_spec()
+    spec.pop("unit")
+    path.write_text(yaml.safe_dump(spec))
+    assert load_scene_source(path).unit == 0.04  # no unit of its own: the default
+    assert load_scene_source("sliding-obstacle", unit=0.08).unit == 0.08  # a preset's is overridden too
 
 
 def test_presets_are_the_papers_revolving_door_and_a_sliding_obstacle():

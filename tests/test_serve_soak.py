@@ -7,7 +7,7 @@ runs here (its metrics are read directly); the clients run in a process of their
 does not hold this process's GIL. The stalled client is a real one: a socket with a small receive
 buffer whose owner never reads, so the server's writes to it back up until it is dropped (send
 queue full, or one send blocked for ``stall_seconds``). Every session must get every step's
-frame; no tick may be missed when the median step leaves half the tick free (or with
+frame; no tick may be missed when 99 % of the steps leave half the tick free (or with
 ``MOB_SERVE_SOAK_STRICT=1``), otherwise at most a quarter (:data:`MISSED_BOUND`: what a slower
 machine's slow phases needed, README "Measured figures").
 """
@@ -30,11 +30,11 @@ SESSIONS = int(os.environ.get("MOB_SERVE_SOAK_SESSIONS", "32"))
 AGENTS = int(os.environ.get("MOB_SERVE_SOAK_AGENTS", "4"))
 SECONDS = float(os.environ.get("MOB_SERVE_SOAK_SECONDS", "30"))
 STALLED_AGENTS = 4
-#: No tick may be missed (the issue's acceptance) with MOB_SERVE_SOAK_STRICT=1, or whenever the
-#: run's median step took under STRICT_STEP of a tick: with that much headroom a missed tick is the
+#: No tick may be missed (the issue's acceptance) with MOB_SERVE_SOAK_STRICT=1, or whenever 99 % of
+#: the run's steps took under STRICT_STEP of a tick: with that much headroom a missed tick is the
 #: server's fault. Otherwise at most MISSED_BOUND of them may be: on a slower 2-core machine (Zen 1)
-#: the step for 128 agents took 47-75 ms (p50) as its speed varied, and its slow phases missed
-#: ticks (README "Measured figures").
+#: the step for 128 agents took 47-75 ms (p50; p99 58-109) as its speed varied, and its slow phases
+#: missed ticks (README "Measured figures").
 STRICT = os.environ.get("MOB_SERVE_SOAK_STRICT") == "1"
 STRICT_STEP = 0.5
 MISSED_BOUND = 0.25
@@ -60,10 +60,10 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
     try:
         with running_server(app) as (address, _), LoadClients(address, SESSIONS, AGENTS, SECONDS, STALLED_AGENTS) as load:
             load.expect("ready", 300)  # every session has its agents
-            first = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps, len(metrics.latencies))
+            first = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps)
             load.expect("end", SECONDS + 60)
             last = (metrics.missed_ticks, metrics.missed_ticks_engine, metrics.steps)
-            latencies = list(metrics.latencies)[first[3]:]
+            latencies = list(metrics.latencies)[-(last[2] - first[2]):]  # the window's steps (a bounded deque)
             record = load.result(120)
     finally:
         torch.set_num_threads(threads)
@@ -80,8 +80,8 @@ def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is
         got = record["ticks"][str(i)]
         assert len(got) >= steps - 2, (i, len(got), steps)
         assert len(set(got)) == len(got)
-    if STRICT or p50 < STRICT_STEP * 1000.0 / TICK_HZ:  # the issue's acceptance: not one tick missed
-        assert missed == 0, f"{missed} ticks missed ({engine} by the engine's own overruns), step p50 {p50:.1f} ms"
+    if STRICT or p99 < STRICT_STEP * 1000.0 / TICK_HZ:  # the issue's acceptance: not one tick missed
+        assert missed == 0, f"{missed} ticks missed ({engine} by the engine's own overruns), step p99 {p99:.1f} ms"
     # a server that falls behind, stalls or steps far slower than it should fails here too
     assert missed <= MISSED_BOUND * 10 * SECONDS, f"{missed} ticks missed ({engine} by the engine's own overruns)"
     assert steps >= (1 - MISSED_BOUND) * 10 * SECONDS

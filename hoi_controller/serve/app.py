@@ -92,19 +92,21 @@ def serving_in_thread(app, limits, host: str = "127.0.0.1", port: int = 0, **ove
     import uvicorn
 
     sock = listening_socket(host, port, limits.send_buffer_bytes)
-    server = uvicorn.Server(uvicorn_config(app, limits, **dict({"lifespan": "on"}, **overrides)))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="hoi-serve", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 60
+    server = thread = None
     try:
+        server = uvicorn.Server(uvicorn_config(app, limits, **dict({"lifespan": "on"}, **overrides)))
+        thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, name="hoi-serve", daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 60
         while not server.started:
             if time.monotonic() > deadline or not thread.is_alive():
                 raise ServeError(f"the server on {host}:{sock.getsockname()[1]} did not start")
             time.sleep(0.02)
         yield f"{host}:{sock.getsockname()[1]}", server
     finally:
-        server.should_exit = True
-        thread.join(timeout=30)
+        if thread is not None:
+            server.should_exit = True
+            thread.join(timeout=30)
         sock.close()
 
 

@@ -53,10 +53,14 @@ async def _session(url: str, index: int, places: list, preset: str, record: dict
         host, port = url.split("/")[2].split("?")[0].rsplit(":", 1)
         host = host.strip("[]")
         sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        sock.settimeout(OPEN_SECONDS)
-        sock.connect((host, int(port)))
-        sock.settimeout(None)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            sock.settimeout(OPEN_SECONDS)
+            sock.connect((host, int(port)))
+            sock.settimeout(None)
+        except OSError:
+            sock.close()
+            raise
     async with connect(url, sock=sock, max_size=None, max_queue=1 if stall else 64, open_timeout=OPEN_SECONDS,
                        close_timeout=5) as ws:
         async def ask(message: dict) -> dict:
@@ -99,7 +103,7 @@ async def run(address: str, sessions: int, agents: int, seconds: float, stalled_
     url = f"ws://{address}/ws" + (f"?token={quote(token)}" if token else "")
     record: dict = {"ready": set(), "ticks": {}, "window": False, "errors": []}
     stop = asyncio.Event()
-    places = positions(sessions * agents)
+    places = positions(sessions * agents + stalled_agents)  # the stalled session's agents stand apart
 
     async def guarded(*args, **kwargs):
         try:
@@ -116,13 +120,19 @@ async def run(address: str, sessions: int, agents: int, seconds: float, stalled_
         record["window"] = True
         print("ready", file=out, flush=True)
         if stalled_agents > 0:
-            tasks.append(asyncio.create_task(guarded(url, sessions, places[:stalled_agents], preset, record, stop,
+            tasks.append(asyncio.create_task(guarded(url, sessions, places[sessions * agents:], preset, record, stop,
                                                      stall=True)))
         await asyncio.sleep(seconds)
         record["window"] = False
         print("end", file=out, flush=True)
     stop.set()
-    await asyncio.wait_for(asyncio.gather(*tasks), DRAIN_SECONDS + 30)
+    # a session still in its handshake may wait OPEN_SECONDS; the record is printed all the same
+    _, pending = await asyncio.wait(tasks, timeout=DRAIN_SECONDS + 30)
+    for task in pending:
+        task.cancel()
+    if pending:
+        record["errors"].append(f"{len(pending)} session(s) had not ended {DRAIN_SECONDS + 30} s after the run")
+        await asyncio.wait(pending, timeout=5)
     return {"ticks": record["ticks"], "close": record.get("close"), "errors": record["errors"],
             "ready": len(record["ready"])}
 
@@ -141,7 +151,8 @@ class LoadClients:
             command += ["--token", token]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
         self._lines: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
+        self._reader = threading.Thread(target=self._read, name="loadgen-reader", daemon=True)
+        self._reader.start()
 
     def _read(self) -> None:
         for line in self.process.stdout:
@@ -175,6 +186,8 @@ class LoadClients:
     def __exit__(self, *exc) -> None:
         self.process.kill()
         self.process.wait()
+        self._reader.join(timeout=5)  # the pipe ends with the process
+        self.process.stdout.close()
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -99,7 +99,7 @@ class Rotate(Motion):
             raise SceneError(f"{where}.deg_per_s: must be 0 (still) or between {MIN_DEG_PER_S:g} and "
                              f"{MAX_DEG_PER_S:g} in magnitude, got {speed!r}")
         return cls(axis / np.linalg.norm(axis), finite_vector(spec.get("center", [0, 0, 0]), 3, f"{where}.center"),
-                   speed, finite_number(spec.get("phase_deg", 0), where))
+                   speed, finite_number(spec.get("phase_deg", 0), f"{where}.phase_deg"))
 
     def pose(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         # Rodrigues, R = cos I + sin [a]x + (1 - cos) a a^T: called for every part at every step
