@@ -9,7 +9,7 @@ into occupancy, network, field and the rest. The baseline steps the same agents 
 time (one single-agent engine each, a Python loop), as a caller without batching would.
 Real time is 10 steps a second for every agent. On CUDA it adds N = 10,000. With
 ``--precision int8`` (CPU) the controller's linear layers are int8 (:mod:`hoi_controller.quantize`)
-and each row also times the float32 controller on the same agents, with the ratio.
+and each row also times the float32 controller on the same agents (step and network), with the ratios.
 """
 
 from __future__ import annotations
@@ -156,10 +156,10 @@ def main() -> None:
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"rollout step, config {args.config} ({controller.num_parameters() / 1e6:.1f} M parameters), noise on, "
           f"field regulation on, {args.precision}, {name}")
-    extra = " float32 ms/step | float32 / int8 |" if float32 else ""
+    extra = " float32 ms/step | float32 / int8 | float32 network ms | network float32 / int8 |" if float32 else ""
     print("| N | ms/step | agent-steps/s | x real time | occupancy ms | network ms | field ms | other ms | "
           "naive loop agent-steps/s | batched / naive |" + extra)
-    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if float32 else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|---|" if float32 else ""))
     for n in sizes:
         positions, headings = starts(n, rng)
         steps = max(2, min(20, 2000 // n))
@@ -171,8 +171,9 @@ def main() -> None:
             naive_rate = n / time_naive(policy, scene, positions, headings, device, max(1, min(5, 200 // n)))
             naive, ratio = f"{naive_rate:,.0f}", f"{rate / naive_rate:.1f}x"
         if float32:
-            base, _ = time_batched(engine_for(float32, scene, positions, headings, device), steps)
-            extra = f" {base * 1e3:.1f} | {base / seconds:.2f}x |"
+            base, base_split = time_batched(engine_for(float32, scene, positions, headings, device), steps)
+            extra = (f" {base * 1e3:.1f} | {base / seconds:.2f}x | {base_split['network'] * 1e3:.1f} | "
+                     f"{base_split['network'] / split['network']:.2f}x |")
         print(f"| {n:,} | {seconds * 1e3:.1f} | {rate:,.0f} | {rate / (10 * n):.2f} | {split['occupancy'] * 1e3:.1f} | "
               f"{split['network'] * 1e3:.1f} | {split['field'] * 1e3:.1f} | {split['other'] * 1e3:.1f} | "
               f"{naive or 'not run'} | {ratio or '-'} |" + extra)
@@ -184,7 +185,7 @@ def main() -> None:
     dense = sum(p.numel() * p.element_size() for name, p in controller.named_parameters()
                 if not (sparse and name.startswith("occupancy_embed.")))
     stream = read_rate(device)
-    print(f"batch 1: the network reads {dense / 1e6:.0f} MB of weights every step "
+    print(f"batch 1: the {'float32 ' if float32 else ''}network reads {dense / 1e6:.0f} MB of weights every step "
           f"({'besides the sparsely read' if sparse else 'with the'} occupancy embedding); at this device's "
           f"{stream / 1e9:.1f} GB/s streaming rate that alone takes {dense / stream * 1e3:.1f} ms")
     print("goals: batch-1 step under 10 ms on CPU; 64 agents in real time (x real time >= 1) on 2 CPU cores; "

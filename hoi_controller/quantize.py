@@ -8,8 +8,9 @@ kernels, AVX2 and newer). The input embeddings, the attention projections, the h
 the normalisation statistics and field regulation stay float32.
 
 What it buys and costs (README "Measured figures"; 2-core Zen 3): the paper config's network
-runs 1.3-1.7x faster (batch 1 to 128), and one step's output moves by about 0.6 % (relative
-RMS) against float32 for the same inputs and noise; over 10 s rollouts of demo-tiny, ``hoi-eval
+runs 1.3-1.6x faster, a whole engine step 1.2-1.3x (1 to 128 agents, ``bench/rollout.py
+--precision int8``), and one step's output moves by about 0.6 % (relative RMS) against float32
+for the same inputs and noise (``tests/test_quantize.py`` bounds it at 2 %); over 10 s rollouts of demo-tiny, ``hoi-eval
 --precision int8`` moved the mean figures of three seeds by less than float32's own range over
 those seeds (DT 247 against 226 cm, range 202-239), all a little worse. One agent's inputs
 can coarsen the others' int8 arithmetic only within the bound a layer norm sets (a goal 10 km

@@ -44,9 +44,9 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to bind; beyond loopback a --token is required.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port.")] = 8765,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
-    precision: Annotated[str, typer.Option(help="float32, or int8 (CPU only): the controller's linear layers "
-                                                "quantized, about 1.4x less network time for a ~2 % change "
-                                                "of its output (README \"hoi-serve\").")] = "float32",
+    precision: Annotated[str, typer.Option(help="float32, or int8 (CPU only): the occupancy embedding and "
+                                                "feed-forward layers in int8, 1.3-1.6x less network time, output "
+                                                "within 2 % of float32's (README \"hoi-serve\").")] = "float32",
     max_agents: Annotated[int, typer.Option(help="Most agents over all sessions.")] = 4096,
     max_sessions: Annotated[int, typer.Option(help="Most concurrent sessions.")] = 64,
     agents_per_session: Annotated[int, typer.Option(help="Most agents one session may place.")] = 64,
