@@ -98,7 +98,7 @@ def main() -> None:
     parser.add_argument("--store", type=Path, help="a MOB store with statistics (default: a small demo store)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="float32", choices=["float32", "int8"],
-                        help="int8: the controller's linear layers quantized (CPU; hoi-serve --precision int8)")
+                        help="int8: the controller's heavy linear layers in int8 (CPU; hoi-serve --precision int8)")
     args = parser.parse_args()
     counts = [int(v) for v in args.agents.split(",")]
     if any(n < 1 or n % args.agents_per_session for n in counts):

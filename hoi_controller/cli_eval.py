@@ -31,7 +31,7 @@ def evaluate(
     batch_size: Annotated[int, typer.Option(help="Clips rolled out at once.")] = 32,
     seed: Annotated[int, typer.Option(help="Seed of the controller's noise (batch b uses its own stream).")] = 0,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
-    precision: Annotated[str, typer.Option(help="float32, or int8: the checkpoints' linear layers quantized for CPU "
+    precision: Annotated[str, typer.Option(help="float32, or int8: the checkpoints' heavy linear layers in int8 for CPU "
                                                 "inference (hoi_controller.quantize), to measure what that costs.")] = "float32",
     methods: Annotated[str, typer.Option(help="Comma-separated rows: gt, model, straight-line.")] = "gt,model,straight-line",
     baseline: Annotated[list[str] | None, typer.Option("--baseline", help="LABEL=CKPT or LABEL=ZOO_NAME: another checkpoint rolled out like the model (same clips and seeds), a row named LABEL (e.g. 'w/o FR=runs/nofr/checkpoints/step-0001000.pt'); repeat for several.")] = None,

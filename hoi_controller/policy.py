@@ -39,7 +39,8 @@ class Policy:
     ``soft_contacts``: the foot-contact rule of the windows it was trained on was "soft" (the
     authors' 1 / 0.5 / 0; "hard" or unrecorded: 0 / 1), which inference uses for start states and
     for the contacts :func:`~mob_builder.canonical.features.advance` recomputes. ``precision``:
-    ``float32``, or ``int8`` (linear layers quantized for CPU inference, :mod:`hoi_controller.quantize`).
+    ``float32``, or ``int8`` (the occupancy embedding and feed-forward layers in int8 for CPU
+    inference, :mod:`hoi_controller.quantize`).
     """
 
     controller: Controller
@@ -66,7 +67,7 @@ def load_policy(source: str | Path, device: str | torch.device = "cpu", precisio
     """The policy at ``source``, on ``device`` (eval mode, no grad): a training checkpoint
     (``.pt``), a weights file (``.safetensors``, :mod:`hoi_controller.zoo.weights`) or the name
     of a zoo model (``demo-tiny``: its verified weights, downloaded first when not local).
-    ``precision`` ``int8`` quantizes its linear layers for CPU inference (:mod:`hoi_controller.quantize`).
+    ``precision`` ``int8`` quantizes its heavy linear layers for CPU inference (:mod:`hoi_controller.quantize`).
 
     Raises :class:`PolicyError` (naming the file) for a missing or oversized file, a file that
     is not a readable hoi-train checkpoint or weights file, one of another feature layout, or
