@@ -65,7 +65,7 @@ def engine_alone(policy: Policy, device, n: int, seconds: float) -> tuple[float,
     return float(np.percentile(times, 50) * 1e3), float(np.percentile(times, 99) * 1e3)
 
 
-def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> dict:
+def served(policy: Policy, device, n: int, per_session: int, seconds: float, frames: str = "json") -> dict:
     """A real server (this process) under ``n`` agents of load clients (a process of their own)."""
     sessions = n // per_session
     limits = ServeLimits(max_agents=n, max_sessions=sessions + 2,
@@ -74,7 +74,7 @@ def served(policy: Policy, device, n: int, per_session: int, seconds: float) -> 
     metrics = ticker.metrics
     app = create_app(SessionManager(ticker, SceneCatalog(), limits))
     with serving_in_thread(app, limits, ws_ping_interval=None) as (address, _), \
-            LoadClients(address, sessions, per_session, seconds) as load:
+            LoadClients(address, sessions, per_session, seconds, frames=frames) as load:
         load.expect("ready", 600)
         missed, first = metrics.missed_ticks, metrics.steps
         load.expect("end", seconds + 120)
@@ -97,6 +97,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--store", type=Path, help="a MOB store with statistics (default: a small demo store)")
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--frames", default="json", choices=["json", "binary"],
+                        help="how the clients ask for their frames (hello frames)")
     parser.add_argument("--precision", default="float32", choices=["float32", "int8"],
                         help="int8: the controller's heavy linear layers in int8 (CPU; hoi-serve --precision int8)")
     args = parser.parse_args()
@@ -115,14 +117,14 @@ def main() -> None:
     policy = fresh_policy(args.config, args.store, device, args.precision)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"hoi-serve at {TICK_HZ:.0f} Hz, config {args.config} ({args.precision}), {args.agents_per_session} agents "
-          f"per session, {args.seconds:.0f} s per row, {name}")
+          f"per session, {args.frames} frames, {args.seconds:.0f} s per row, {name}")
     print(f"| {'agents':>6} | {'engine p50 ms':>13} | {'engine p99 ms':>13} | {'served p50 ms':>13} | "
           f"{'served p99 ms':>13} | {'served/engine p50':>17} | {'missed ticks':>12} | {'client Hz':>9} | real time |")
     print("|" + "|".join("-" * (w + 2) for w in (6, 13, 13, 13, 13, 17, 12, 9, 9)) + "|")
     best = 0
     for n in counts:
         e50, e99 = engine_alone(policy, device, n, min(args.seconds, 3.0))
-        s = served(policy, device, n, args.agents_per_session, args.seconds)
+        s = served(policy, device, n, args.agents_per_session, args.seconds, args.frames)
         best = n if s["realtime"] else best
         print(f"| {n:>6} | {e50:>13.1f} | {e99:>13.1f} | {s['p50']:>13.1f} | {s['p99']:>13.1f} | "
               f"{s['p50'] / e50:>16.2f}x | {s['missed']:>12} | {s['rate']:>9.1f} | {'yes' if s['realtime'] else 'no':>9} |",

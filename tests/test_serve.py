@@ -88,6 +88,79 @@ def test_a_realtime_session_gets_frames_of_its_own_agents_at_10_hz(server):
             assert abs(joints[0, 0] - 0.5) < 0.3 and abs(joints[0, 1] - 0.5) < 0.3  # standing where it was put
 
 
+def test_binary_frames_carry_the_json_frames_values(server):
+    """Two realtime sessions on one server, one JSON and one binary: the binary one gets every
+    frame as bytes holding its own agents, each tick's with the tick and time of the JSON
+    session's frame (the values themselves: the round-trip test below)."""
+    from hoi_controller.serve.binary import decode_binary_frame
+
+    with connect(f"ws://{server}/ws") as binary, connect(f"ws://{server}/ws") as text:
+        for hello in ({"mode": "step", "frames": "binary"}, {"frames": "msgpack"}):  # refused, the session goes on
+            binary.send(json.dumps({"type": "hello", "version": 1, **hello}))
+            assert recv_json(binary)["field"] == "frames"
+        binary.send(json.dumps({"type": "hello", "version": 1, "frames": "binary"}))
+        assert recv_json(binary)["frames"] == "binary"
+        text.send(json.dumps({"type": "hello", "version": 1}))
+        assert recv_json(text)["frames"] == "json"
+        for ws in (binary, text):
+            ws.send(json.dumps({"type": "scene", "preset": "floor"}))
+            assert recv_json(ws, timeout=30)["type"] == "scene_ready"
+        binary.send(json.dumps({"type": "add_agents", "agents": [{"position": [0.3, -0.2, 0.0], "heading": 0.5},
+                                                                 {"position": [-0.4, 0.6, 0.0], "heading": 2.0}]}))
+        mine = None
+        while mine is None:  # the JSON replies stay text; frames already coming are bytes
+            message = binary.recv(timeout=30)
+            if isinstance(message, str):
+                mine = json.loads(message)["agents"]
+        text.send(json.dumps({"type": "add_agents", "agents": [{"position": [1.0, 1.0, 0.0], "heading": 0.0}]}))
+        assert recv_json(text, timeout=30)["type"] == "agents_added"
+        frames = []
+        while len(frames) < 4:
+            message = binary.recv(timeout=20)
+            assert isinstance(message, bytes), message  # no JSON frame reaches a binary session
+            frames.append(decode_binary_frame(message))
+        got = frames[-1]
+        assert got["ids"].tolist() == mine and got["joints"].shape == (2, 22, 3) and got["poses"].shape == (2, 22, 3)
+        ticks = [f["tick"] for f in frames]
+        assert ticks == sorted(set(ticks))
+        assert np.allclose(frames[0]["joints"][:, 0, :2], [[0.3, -0.2], [-0.4, 0.6]], atol=0.3)  # where they were put
+        json_frame = None
+        while json_frame is None or json_frame.tick < got["tick"]:
+            message = json.loads(text.recv(timeout=20))
+            json_frame = Frame.model_validate(message) if message["type"] == "frame" else json_frame
+        assert json_frame.tick == got["tick"] and abs(json_frame.t - got["t"]) < 1e-9
+    assert len(json_frame.agents) == 1 and json_frame.agents[0].id not in mine
+
+
+def test_binary_frames_round_trip_and_refuse_damage():
+    from hoi_controller.serve.binary import AGENT_BYTES, HEADER, decode_binary_frame, encode_binary_frame
+    from hoi_controller.serve.sessions import encode_frame
+    from hoi_controller.trajectory import StepResult
+
+    rng = np.random.default_rng(0)
+    n = 5
+    arrays = StepResult(ids=np.arange(10, 10 + n), t=np.zeros(n), joints=rng.normal(size=(n, 22, 3)).astype(np.float32),
+                        poses=rng.normal(size=(n, 22, 3)).astype(np.float32),
+                        trans=rng.normal(size=(n, 3)).astype(np.float32), reached=np.array([1, 0, 1, 0, 0], bool),
+                        done=np.array([0, 0, 1, 0, 1], bool), goal_distance=rng.random(n).astype(np.float32),
+                        penetration=np.array([0, 3, 0, 70000, 1]), goal_world=np.zeros((n, 5, 3)),
+                        goal_mask=np.zeros((n, 5), bool))
+    rows = np.array([4, 1, 3])
+    data = encode_binary_frame(7, 0.7, arrays, rows)
+    assert len(data) == HEADER.size + 3 * AGENT_BYTES == 24 + 3 * (8 + 12 + 264 + 264 + 4 + 4 + 1 + 1)
+    got = decode_binary_frame(data)
+    reference = json.loads(encode_frame(7, 0.7, arrays, rows))  # the JSON frame of the same rows
+    assert got["tick"] == reference["tick"] == 7 and got["t"] == 0.7
+    for key in ("trans", "joints", "poses", "goal_distance"):
+        assert np.allclose(got[key], [a[key] for a in reference["agents"]], atol=1e-5), key
+    for key in ("id", "reached", "done", "penetration"):
+        assert got["ids" if key == "id" else key].tolist() == [a[key] for a in reference["agents"]], key
+    for bad, message in ((data[:10], "shorter than its 24-byte header"), (b"JUNK" + data[4:], "not a binary frame"),
+                         (data[:-1], "needs 1698 bytes, got 1697"), (data + b"\0", "needs 1698 bytes, got 1699")):
+        with pytest.raises(ValueError, match=message):
+            decode_binary_frame(bad)
+
+
 def test_step_mode_replays_the_engine_exactly(server, checkpoint):
     """A simulator's session: frames on demand equal the same commands on a local engine."""
     from hoi_controller.policy import load_policy

@@ -270,10 +270,19 @@ def test_load_clients_in_their_own_process_place_their_agents_and_count_every_fr
             load.expect("end", 30)
             steps = manager.ticker.metrics.steps - first
             record = load.result(60)
+        with LoadClients(address, 2, 2, 1.0, token="s3cret", frames="binary") as binary:
+            binary.expect("ready", 60)
+            first = manager.ticker.metrics.steps
+            binary.expect("end", 30)
+            binary_steps = manager.ticker.metrics.steps - first
+            binary_record = binary.result(60)
     assert record["errors"] == [] and record["ready"] == 3 and record["close"] is None
     for ticks in record["ticks"].values():  # every step's frame, each once
         assert len(ticks) >= steps - 2 and len(set(ticks)) == len(ticks)
     assert steps >= 15  # 1.5 s at 20 Hz, some slack for a loaded machine
+    assert binary_record["errors"] == [] and len(binary_record["ticks"]) == 2  # the ticks read from binary frames
+    for ticks in binary_record["ticks"].values():
+        assert len(ticks) >= binary_steps - 2 and ticks == sorted(set(ticks))
 
 
 def test_a_60_m_triangle_is_refused_before_voxelizing():

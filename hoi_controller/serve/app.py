@@ -205,8 +205,11 @@ def create_app(manager: SessionManager | None, token: str | None = None, playbac
             return
         await websocket.accept()
 
-        async def send(text: str):
-            await websocket.send_text(text)
+        async def send(message: str | bytes):
+            if isinstance(message, bytes):
+                await websocket.send_bytes(message)
+            else:
+                await websocket.send_text(message)
 
         async def close(code: int, reason: str):
             await websocket.close(code=code, reason=reason)

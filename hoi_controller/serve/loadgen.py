@@ -3,7 +3,7 @@ be: their frame parsing must not take the server's GIL (the soak test, ``bench/s
 check of a server you run yourself).
 
 ``python -m hoi_controller.serve.loadgen HOST:PORT --sessions 32 --agents 4 --seconds 30
-[--stalled-agents 4] [--preset floor] [--token T]`` opens SESSIONS realtime sessions of AGENTS
+[--stalled-agents 4] [--preset floor] [--token T] [--frames json|binary]`` opens SESSIONS realtime sessions of AGENTS
 agents each (standing on a grid about the origin, heading +x) and prints ``ready`` once all of
 them have their agents. With ``--stalled-agents`` it then opens one more session of that many
 agents whose socket is never read (a tiny receive buffer: the server's writes back up until it
@@ -29,6 +29,8 @@ import threading
 import time
 from urllib.parse import quote
 
+from hoi_controller.serve.binary import HEADER
+
 OPEN_SECONDS = 120  # the handshake of one session, on a machine busy serving the others
 DRAIN_SECONDS = 20  # the stalled client reads what reached it after the run, at most this long
 #: Agents stand on a square grid this far apart (m), closer when that would leave the 12 m floor.
@@ -44,7 +46,7 @@ def positions(count: int) -> list[list[float]]:
 
 
 async def _session(url: str, index: int, places: list, preset: str, record: dict, stop: asyncio.Event,
-                   stall: bool = False) -> None:
+                   stall: bool = False, frames: str = "json") -> None:
     from websockets.asyncio.client import connect
 
     sock = None
@@ -66,13 +68,16 @@ async def _session(url: str, index: int, places: list, preset: str, record: dict
         async def ask(message: dict) -> dict:
             await ws.send(json.dumps(message))
             while True:
-                reply = json.loads(await asyncio.wait_for(ws.recv(), OPEN_SECONDS))
+                text = await asyncio.wait_for(ws.recv(), OPEN_SECONDS)
+                if isinstance(text, bytes):  # a binary frame
+                    continue
+                reply = json.loads(text)
                 if reply["type"] != "frame":
                     if reply["type"] == "error":
                         raise RuntimeError(f"session {index}: {reply}")
                     return reply
 
-        await ask({"type": "hello", "version": 1})
+        await ask({"type": "hello", "version": 1, "frames": frames})
         await ask({"type": "scene", "preset": preset})
         await ask({"type": "add_agents", "agents": [{"position": p, "heading": 0.0} for p in places]})
         if stall:
@@ -92,12 +97,16 @@ async def _session(url: str, index: int, places: list, preset: str, record: dict
                 text = await asyncio.wait_for(ws.recv(), 1.0)
             except asyncio.TimeoutError:
                 continue
-            if text.startswith('{"type":"frame"') and record["window"]:
+            if not record["window"]:
+                continue
+            if isinstance(text, bytes):
+                ticks.append(HEADER.unpack_from(text)[1])
+            elif text.startswith('{"type":"frame"'):
                 ticks.append(json.loads(text)["tick"])
 
 
 async def run(address: str, sessions: int, agents: int, seconds: float, stalled_agents: int = 0,
-              preset: str = "floor", token: str | None = None, out=sys.stdout) -> dict:
+              preset: str = "floor", token: str | None = None, frames: str = "json", out=sys.stdout) -> dict:
     """The load of the module docstring against ``address`` (``host:port``); prints ``ready`` and
     ``end`` to ``out`` and returns the record the JSON line holds."""
     url = f"ws://{address}/ws" + (f"?token={quote(token)}" if token else "")
@@ -111,8 +120,8 @@ async def run(address: str, sessions: int, agents: int, seconds: float, stalled_
         except Exception as exc:  # reported, never hung on
             record["errors"].append(f"{type(exc).__name__}: {exc}")
 
-    tasks = [asyncio.create_task(guarded(url, i, places[i * agents:(i + 1) * agents], preset, record, stop))
-             for i in range(sessions)]
+    tasks = [asyncio.create_task(guarded(url, i, places[i * agents:(i + 1) * agents], preset, record, stop,
+                                         frames=frames)) for i in range(sessions)]
     deadline = time.monotonic() + OPEN_SECONDS * 2
     while len(record["ready"]) < sessions and time.monotonic() < deadline and not record["errors"]:
         await asyncio.sleep(0.05)
@@ -143,10 +152,10 @@ class LoadClients:
     kills the process on exit. Arguments as :func:`run`'s."""
 
     def __init__(self, address: str, sessions: int, agents: int, seconds: float, stalled_agents: int = 0,
-                 preset: str = "floor", token: str | None = None) -> None:
+                 preset: str = "floor", token: str | None = None, frames: str = "json") -> None:
         command = [sys.executable, "-m", "hoi_controller.serve.loadgen", address, "--sessions", str(sessions),
                    "--agents", str(agents), "--seconds", str(seconds), "--stalled-agents", str(stalled_agents),
-                   "--preset", preset]
+                   "--preset", preset, "--frames", frames]
         if token:
             command += ["--token", token]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
@@ -201,11 +210,13 @@ def main(argv: list[str] | None = None) -> None:
                                                                        "(0: no such session)")
     parser.add_argument("--preset", default="floor", help="the scene preset every session uses")
     parser.add_argument("--token", help="the server's token, if it has one")
+    parser.add_argument("--frames", choices=["json", "binary"], default="json",
+                        help="how the realtime sessions ask for their frames")
     args = parser.parse_args(argv)
     if args.sessions < 1 or args.agents < 1 or args.seconds <= 0 or args.stalled_agents < 0:
         parser.error("--sessions and --agents must be at least 1, --seconds positive, --stalled-agents at least 0")
     result = asyncio.run(run(args.address, args.sessions, args.agents, args.seconds, args.stalled_agents,
-                             args.preset, args.token))
+                             args.preset, args.token, args.frames))
     print(json.dumps(result), flush=True)
 
 

@@ -8,7 +8,8 @@ client-chosen integer or string up to 64 characters); the reply to it echoes tha
 Units and frames: world right-handed, z up, metres, seconds. Poses in ``frame`` messages are per
 agent: ``trans [3]`` (SMPL-H translation: pelvis minus the body's J0), ``joints [22][3]`` world
 positions in SMPL's body-joint order, ``poses [22][3]`` axis-angle (root global), at the
-controller's 10 Hz.
+controller's 10 Hz. A realtime session may ask for its frames as binary messages of
+little-endian arrays instead (``hello`` ``frames: "binary"``, :mod:`hoi_controller.serve.binary`).
 
 A bad frame is answered by an ``error`` frame naming the field (``field``, dotted path into the
 message, e.g. ``agents.0.position``) and the problem; it never closes another session. The JSON
@@ -53,11 +54,14 @@ class _Message(BaseModel):
 class Hello(_Message):
     """Opens the session: the protocol ``version`` the client speaks and how it is driven:
     ``realtime`` (the server steps every 100 ms and pushes a ``frame`` each tick) or ``step``
-    (the session's agents move only when the client sends ``step``, as a simulator does)."""
+    (the session's agents move only when the client sends ``step``, as a simulator does).
+    ``frames``: ``json`` (default), or ``binary`` (realtime only): each tick's frame as one binary
+    message of little-endian arrays (:mod:`hoi_controller.serve.binary`), for many agents."""
 
     type: Literal["hello"]
     version: int
     mode: Literal["realtime", "step"] = "realtime"
+    frames: Literal["json", "binary"] = "json"
 
 
 class MeshUpload(BaseModel):
@@ -182,6 +186,7 @@ class Welcome(_Message):
     version: int = PROTOCOL_VERSION
     session: str
     mode: Literal["realtime", "step"]
+    frames: Literal["json", "binary"] = "json"
     tick_hz: float
     presets: list[str]
     joint_names: list[str]

@@ -25,6 +25,7 @@ import numpy as np
 import orjson
 import torch
 
+from hoi_controller.serve.binary import encode_binary_frame
 from hoi_controller.serve.protocol import (
     GOAL_PART_NAMES,
     PROTOCOL_VERSION,
@@ -113,15 +114,18 @@ def _peek(text: str | bytes) -> tuple[str | None, object]:
 class Session:
     """One client: its send queue and sender task, state, agents and (step mode) engine.
 
-    ``send(text)`` / ``close(code, reason)`` are the transport's coroutines (the WebSocket's).
+    ``send(message)`` (text, or bytes for binary frames) / ``close(code, reason)`` are the
+    transport's coroutines (the WebSocket's).
     """
 
-    def __init__(self, manager: SessionManager, send: Callable[[str], Awaitable], close: Callable[[int, str], Awaitable],
+    def __init__(self, manager: SessionManager, send: Callable[[str | bytes], Awaitable],
+                 close: Callable[[int, str], Awaitable],
                  peer: str = "") -> None:
         self.manager, self._send, self._close, self.peer = manager, send, close, peer
         self.id = uuid.uuid4().hex[:12]
-        self.queue: asyncio.Queue[str] = asyncio.Queue(maxsize=manager.limits.send_queue_frames)
+        self.queue: asyncio.Queue[str | bytes] = asyncio.Queue(maxsize=manager.limits.send_queue_frames)
         self.mode: str | None = None  # None until hello
+        self.frames = "json"  # or "binary": realtime frames as hoi_controller.serve.binary bytes
         self.scene = None
         self.agents: list[int] = []
         self.engine = None  # step mode only
@@ -144,8 +148,8 @@ class Session:
         except Exception:  # the transport is gone: the receive loop ends the session
             pass
 
-    def offer(self, text: str) -> bool:
-        """Queue ``text`` for the client without waiting; a full queue drops the client."""
+    def offer(self, text: str | bytes) -> bool:
+        """Queue ``text`` (or a binary frame) for the client without waiting; a full queue drops the client."""
         if self.closing:
             return False
         stalled = self.sending_since is not None and time.monotonic() - self.sending_since
@@ -254,7 +258,8 @@ class SessionManager:
         for session_id, picked in rows.items():
             session = self.sessions.get(session_id)
             if session is not None and not session.closing:
-                session.offer(encode_frame(tick, t, arrays, np.asarray(picked)))
+                encode = encode_binary_frame if session.frames == "binary" else encode_frame
+                session.offer(encode(tick, t, arrays, np.asarray(picked)))
 
     # --- messages ----------------------------------------------------------------------------
 
@@ -306,10 +311,14 @@ class SessionManager:
         if message.version != PROTOCOL_VERSION:
             raise ProtocolError("version", f"protocol version {message.version} is not served; this server speaks "
                                 f"{PROTOCOL_VERSION}")
-        session.mode = message.mode
+        if message.frames == "binary" and message.mode != "realtime":
+            raise ProtocolError("frames", "binary frames are for realtime sessions; a step session's frames "
+                                "answer its requests in JSON")
+        session.mode, session.frames = message.mode, message.frames
         session.offer(_dump({
             "type": "welcome", "id": message.id, "version": PROTOCOL_VERSION, "session": session.id,
-            "mode": message.mode, "tick_hz": self.ticker.hz, "presets": self.catalog.presets(),
+            "mode": message.mode, "frames": message.frames, "tick_hz": self.ticker.hz,
+            "presets": self.catalog.presets(),
             "joint_names": list(BODY_JOINT_NAMES), "joint_parents": list(BODY_PARENTS),
             "limits": self.limits.as_protocol().model_dump()}))
 
