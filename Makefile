@@ -83,6 +83,7 @@ bench: install
 	$(BIN)/python bench/train_step.py
 	$(BIN)/python bench/chair_iou.py
 	$(BIN)/python bench/serve.py
+	$(BIN)/python bench/fanout.py
 	$(BIN)/python bench/rollout.py
 	$(BIN)/python bench/eval.py
 
