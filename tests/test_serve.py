@@ -143,7 +143,7 @@ def test_binary_frames_round_trip_and_refuse_damage():
                         poses=rng.normal(size=(n, 22, 3)).astype(np.float32),
                         trans=rng.normal(size=(n, 3)).astype(np.float32), reached=np.array([1, 0, 1, 0, 0], bool),
                         done=np.array([0, 0, 1, 0, 1], bool), goal_distance=rng.random(n).astype(np.float32),
-                        penetration=np.array([0, 3, 0, 70000, 1]), goal_world=np.zeros((n, 5, 3)),
+                        penetration=np.array([0, 3, 0, 70000, 2**40]), goal_world=np.zeros((n, 5, 3)),
                         goal_mask=np.zeros((n, 5), bool))
     rows = np.array([4, 1, 3])
     data = encode_binary_frame(7, 0.7, arrays, rows)
@@ -153,10 +153,15 @@ def test_binary_frames_round_trip_and_refuse_damage():
     assert got["tick"] == reference["tick"] == 7 and got["t"] == 0.7
     for key in ("trans", "joints", "poses", "goal_distance"):
         assert np.allclose(got[key], [a[key] for a in reference["agents"]], atol=1e-5), key
-    for key in ("id", "reached", "done", "penetration"):
+    for key in ("id", "reached", "done"):
         assert got["ids" if key == "id" else key].tolist() == [a[key] for a in reference["agents"]], key
+    # a count past int32 is sent as 2**31 - 1 (row 4 holds 2**40)
+    assert got["penetration"].tolist() == [min(a["penetration"], 2**31 - 1) for a in reference["agents"]]
+    assert got["penetration"][0] == 2**31 - 1
+    assert decode_binary_frame(encode_binary_frame(2**32 + 3, 0.0, arrays, np.array([4])))["tick"] == 3  # wraps
     for bad, message in ((data[:10], "shorter than its 24-byte header"), (b"JUNK" + data[4:], "not a binary frame"),
-                         (data[:-1], "needs 1698 bytes, got 1697"), (data + b"\0", "needs 1698 bytes, got 1699")):
+                         (data[:-1], "needs 1698 bytes, got 1697"), (data + b"\0", "needs 1698 bytes, got 1699"),
+                         (data[:-1] + b"\x07", "done holds 7, not 0 or 1")):
         with pytest.raises(ValueError, match=message):
             decode_binary_frame(bad)
 

@@ -38,7 +38,7 @@ STALLED_AGENTS = 4
 #: 58-109) as its speed varied, and its slow phases missed ticks (README "Measured figures").
 STRICT = os.environ.get("MOB_SERVE_SOAK_STRICT") == "1"
 STRICT_STEP = 0.5
-HICCUP_TICKS = 3
+HICCUP_TICKS = max(1, round(0.01 * 10 * SECONDS))  # 1 % of the run's ticks
 MISSED_BOUND = 0.25
 
 
@@ -51,7 +51,7 @@ def checkpoint(demo_store, tmp_path_factory):
 
 
 @pytest.mark.alone  # real time: a test on the other xdist worker would take the core the ticks need
-def test_32_sessions_of_4_agents_for_30_s_no_missed_tick_and_a_stalled_client_is_dropped(checkpoint):
+def test_32_sessions_of_4_agents_for_30_s_keep_their_10_hz_and_a_stalled_client_is_dropped(checkpoint):
     # small send buffers and a 2 s stall limit: the drop shows within the run even at a low frame rate
     limits = ServeLimits(max_agents_per_session=STALLED_AGENTS, max_sessions=SESSIONS + 2, max_agents=1024,
                          send_buffer_bytes=64 << 10, stall_seconds=2.0)

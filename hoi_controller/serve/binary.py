@@ -2,10 +2,11 @@
 
 A realtime session that says ``hello {..., "frames": "binary"}`` receives each tick's frame as
 one binary WebSocket message instead of JSON text (every other message stays JSON). Writing
-JSON is float formatting: about 15 µs an agent on a 2-core Zen 3, 150 ms a tick at 10,000
-agents, more than the tick; these bytes take 0.3 µs an agent in sessions of 64
-(``bench/fanout.py``). Layout (:func:`encode_binary_frame`, :func:`decode_binary_frame`),
-``n`` agents, offsets in bytes, every array C order::
+JSON is float formatting: 9-15 µs an agent on a 2-core Zen 3, at 10,000 agents 89 ms a tick in
+sessions of 64 (156 in sessions of 4), most of the tick; these bytes take 0.3 µs an agent in
+sessions of 64 (2.9 in sessions of 4: 28x and 5x, ``bench/fanout.py``). Layout
+(:func:`encode_binary_frame`, :func:`decode_binary_frame`), ``n`` agents, offsets in bytes,
+every array C order::
 
     0   magic      4 bytes  b"HOIF"
     4   tick       uint32
@@ -17,7 +18,7 @@ agents, more than the tick; these bytes take 0.3 µs an agent in sessions of 64
         joints     float32  [n, 22, 3]  m, world, SMPL body-joint order
         poses      float32  [n, 22, 3]  axis-angle, root global
         goal_distance float32 [n]       m
-        penetration   int32   [n]       solid voxels the body holds (live count)
+        penetration   int32   [n]       solid voxels the body holds (live count, at most 2**31 - 1)
         reached    uint8    [n]         0 / 1
         done       uint8    [n]         0 / 1
 
@@ -43,14 +44,19 @@ AGENT_BYTES = sum(np.dtype(d).itemsize * int(np.prod(s, dtype=np.int64)) for _, 
 def encode_binary_frame(tick: int, t: float, arrays, rows: np.ndarray) -> bytes:
     """The binary frame of the agents at ``rows`` of one step (``arrays``: a numpy
     :class:`~hoi_controller.trajectory.StepResult`)."""
-    parts = [HEADER.pack(MAGIC, int(tick), float(t), len(rows))]
-    parts += [np.ascontiguousarray(getattr(arrays, name)[rows], dtype=dtype).tobytes() for name, dtype, _ in FIELDS]
+    parts = [HEADER.pack(MAGIC, int(tick) % 2**32, float(t), len(rows))]  # the tick wraps after 13 years at 10 Hz
+    for name, dtype, _ in FIELDS:
+        values = getattr(arrays, name)[rows]
+        if name == "penetration":  # a count past int32 says as much as 2**31 - 1 does
+            values = np.minimum(values, np.iinfo(np.int32).max)
+        parts.append(np.ascontiguousarray(values, dtype=dtype).tobytes())
     return b"".join(parts)
 
 
 def decode_binary_frame(data: bytes) -> dict:
     """A binary frame as ``{"type": "frame", "tick", "t", "ids", "trans", ...}`` with numpy arrays
-    (read-only views of ``data``); ValueError naming the problem if it is not one."""
+    (views of ``data``, ``reached`` and ``done`` as bool); ValueError naming the problem if it is
+    not one, flags other than 0 and 1 included."""
     if len(data) < HEADER.size:
         raise ValueError(f"binary frame of {len(data)} bytes is shorter than its {HEADER.size}-byte header")
     magic, tick, t, n = HEADER.unpack_from(data)
@@ -64,5 +70,8 @@ def decode_binary_frame(data: bytes) -> dict:
         count = n * int(np.prod(shape, dtype=np.int64))
         out[name] = np.frombuffer(data, dtype=dtype, count=count, offset=offset).reshape((n, *shape))
         offset += count * np.dtype(dtype).itemsize
-    out["reached"], out["done"] = out["reached"].astype(bool), out["done"].astype(bool)
+    for name in ("reached", "done"):
+        if (out[name] > 1).any():
+            raise ValueError(f"binary frame: {name} holds {int(out[name].max())}, not 0 or 1")
+        out[name] = out[name].astype(bool)
     return out

@@ -1,6 +1,7 @@
 """The ``hoi-serve`` WebSocket protocol: JSON messages validated with pydantic, versioned.
 
-Every frame is one JSON object with a ``type``. A client sends :data:`ClientMessage` frames
+Every frame is one JSON object with a ``type`` (but the binary ``frame`` messages a realtime
+session may ask for, :mod:`hoi_controller.serve.binary`). A client sends :data:`ClientMessage` frames
 (``hello`` first, then ``scene``, ``add_agents``, ``goal`` ... in any order the session's state
 allows); the server answers with :data:`ServerMessage` frames. A frame may carry ``id`` (any
 client-chosen integer or string up to 64 characters); the reply to it echoes that ``id``.
