@@ -41,7 +41,7 @@ def quantized_layers(controller: Controller) -> list[str]:
     goal and the head see raw inputs (a goal 10 km away) and stay float32, so that no agent's
     input can coarsen another's arithmetic."""
     names = ["occupancy_embed"] if getattr(controller, "occupancy_embed", None) is not None else []
-    for i, layer in enumerate(controller.encoder.layers):
+    for i in range(len(controller.encoder.layers)):
         names += [f"encoder.layers.{i}.linear1", f"encoder.layers.{i}.linear2"]
     for i, layer in enumerate(controller.decoder):
         names += [f"decoder.{i}.ff.{k}" for k, m in enumerate(layer.ff) if isinstance(m, nn.Linear)]
