@@ -45,14 +45,15 @@ def positions(count: int) -> list[list[float]]:
     return [[(k % side - (side - 1) / 2) * spacing, (k // side - (side - 1) / 2) * spacing, 0.0] for k in range(count)]
 
 
-async def _session(url: str, index: int, places: list, preset: str, record: dict, stop: asyncio.Event,
-                   stall: bool = False, frames: str = "json") -> None:
+async def _session(address: str, token: str | None, index: int, places: list, preset: str, record: dict,
+                   stop: asyncio.Event, stall: bool = False, frames: str = "json") -> None:
     from websockets.asyncio.client import connect
 
+    url = f"ws://{address}/ws" + (f"?token={quote(token)}" if token else "")
     sock = None
     if stall:  # tiny kernel buffers (set before connecting: the window is agreed then), and the
         # client library reads at most one frame ahead
-        host, port = url.split("/")[2].split("?")[0].rsplit(":", 1)
+        host, port = address.rsplit(":", 1)
         host = host.strip("[]")
         sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
         try:
@@ -109,7 +110,6 @@ async def run(address: str, sessions: int, agents: int, seconds: float, stalled_
               preset: str = "floor", token: str | None = None, frames: str = "json", out=sys.stdout) -> dict:
     """The load of the module docstring against ``address`` (``host:port``); prints ``ready`` and
     ``end`` to ``out`` and returns the record the JSON line holds."""
-    url = f"ws://{address}/ws" + (f"?token={quote(token)}" if token else "")
     record: dict = {"ready": set(), "ticks": {}, "window": False, "errors": []}
     stop = asyncio.Event()
     places = positions(sessions * agents + stalled_agents)  # the stalled session's agents stand apart
@@ -120,7 +120,7 @@ async def run(address: str, sessions: int, agents: int, seconds: float, stalled_
         except Exception as exc:  # reported, never hung on
             record["errors"].append(f"{type(exc).__name__}: {exc}")
 
-    tasks = [asyncio.create_task(guarded(url, i, places[i * agents:(i + 1) * agents], preset, record, stop,
+    tasks = [asyncio.create_task(guarded(address, token, i, places[i * agents:(i + 1) * agents], preset, record, stop,
                                          frames=frames)) for i in range(sessions)]
     deadline = time.monotonic() + OPEN_SECONDS * 2
     while len(record["ready"]) < sessions and time.monotonic() < deadline and not record["errors"]:
@@ -129,7 +129,7 @@ async def run(address: str, sessions: int, agents: int, seconds: float, stalled_
         record["window"] = True
         print("ready", file=out, flush=True)
         if stalled_agents > 0:
-            tasks.append(asyncio.create_task(guarded(url, sessions, places[sessions * agents:], preset, record, stop,
+            tasks.append(asyncio.create_task(guarded(address, token, sessions, places[sessions * agents:], preset, record, stop,
                                                      stall=True)))
         await asyncio.sleep(seconds)
         record["window"] = False
